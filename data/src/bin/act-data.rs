@@ -1,0 +1,184 @@
+//! `act-data`: inspect, check and prepare LeRobot datasets for ACT.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+
+use act_data::chunk::ChunkConfig;
+use act_data::cli;
+
+#[derive(Parser)]
+#[command(
+    name = "act-data",
+    version,
+    about = "Inspect, check and prepare LeRobot datasets (v3.0, v2.1) for ACT"
+)]
+struct Args {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Version, fps, features, episodes, frames, cameras and tasks of a dataset.
+    Info {
+        /// Dataset directory (holds meta/ and data/).
+        dataset: PathBuf,
+        /// Print one JSON object instead of the human summary.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Compute normalization statistics over all frames (LeRobot's definitions).
+    Stats {
+        dataset: PathBuf,
+        /// Store them in meta/stats.json (written atomically).
+        #[arg(long)]
+        write: bool,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Check the stored stats normalize the actions: per dimension mean within 0.01 of 0, std within
+    /// 0.05 of 1, 99.7% within [-3, 3]. Exits non-zero on failure.
+    Validate {
+        dataset: PathBuf,
+        /// Feature to check.
+        #[arg(long, default_value = "action")]
+        feature: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write the training sample that frame INDEX becomes, under LeRobot's batch key names.
+    Sample {
+        dataset: PathBuf,
+        /// Global frame index.
+        #[arg(long)]
+        index: usize,
+        #[arg(long, default_value_t = 100)]
+        chunk_size: usize,
+        #[arg(long, default_value_t = 1)]
+        n_obs_steps: usize,
+        /// Output .safetensors file.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Plot an episode's first action chunks per dimension, with the camera frame at each chunk start.
+    Plot {
+        dataset: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        episode: usize,
+        #[arg(long, default_value_t = 3)]
+        chunks: usize,
+        #[arg(long, default_value_t = 100)]
+        chunk_size: usize,
+        #[arg(long, default_value = "action")]
+        feature: String,
+        /// Output PNG.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match run(Args::parse()) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn run(args: Args) -> Result<ExitCode> {
+    match args.command {
+        Command::Info { dataset, json } => {
+            let ds = cli::open(&dataset)?;
+            print!(
+                "{}",
+                if json {
+                    cli::info_json(&ds)?
+                } else {
+                    cli::info_text(&ds)
+                }
+            );
+        }
+        Command::Stats {
+            dataset,
+            write,
+            json,
+        } => {
+            let ds = cli::open(&dataset)?;
+            let stats = cli::compute_stats(&ds)?;
+            if write {
+                let path = dataset.join("meta/stats.json");
+                stats
+                    .save(&path)
+                    .with_context(|| format!("writing {}", path.display()))?;
+                eprintln!("wrote {}", path.display());
+            }
+            if json || !write {
+                print!(
+                    "{}",
+                    if json {
+                        serde_json::to_string_pretty(&stats.to_json())? + "\n"
+                    } else {
+                        cli::stats_text(&stats)
+                    }
+                );
+            }
+        }
+        Command::Validate {
+            dataset,
+            feature,
+            json,
+        } => {
+            let ds = cli::open(&dataset)?;
+            let report = act_data::validate::check(&ds, &feature)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", cli::validate_text(&report));
+            }
+            if !report.pass {
+                return Ok(ExitCode::from(1));
+            }
+        }
+        Command::Sample {
+            dataset,
+            index,
+            chunk_size,
+            n_obs_steps,
+            out,
+        } => {
+            let ds = cli::open(&dataset)?;
+            let cfg = ChunkConfig {
+                chunk_size,
+                n_obs_steps,
+            };
+            let summary = cli::write_sample(&ds, index, &cfg, &out)?;
+            print!("{summary}");
+        }
+        Command::Plot {
+            dataset,
+            episode,
+            chunks,
+            chunk_size,
+            feature,
+            out,
+        } => {
+            let ds = cli::open(&dataset)?;
+            let frames = act_data::sample::DirectFrames::new(&ds, None);
+            act_data::plot::plot_chunks(&ds, &frames, episode, chunks, chunk_size, &feature, &out)?;
+            eprintln!("wrote {}", out.display());
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}

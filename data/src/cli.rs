@@ -1,0 +1,197 @@
+//! What the `act-data` commands print. Kept in the library so the binary only parses and
+//! delegates, and so tests can check the output.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use serde_json::json;
+
+use crate::chunk::ChunkConfig;
+use crate::dataset::LeRobotDataset;
+use crate::error::Result;
+use crate::sample::{DirectFrames, HostData, build_sample, task_of, write_safetensors};
+use crate::stats::DatasetStats;
+use crate::validate::Report;
+
+pub fn open(path: &Path) -> Result<LeRobotDataset> {
+    LeRobotDataset::open(path)
+}
+
+pub fn info_json(ds: &LeRobotDataset) -> Result<String> {
+    let features: serde_json::Map<String, serde_json::Value> = ds
+        .info
+        .features
+        .iter()
+        .map(|(k, f)| (k.clone(), json!({"dtype": f.dtype, "shape": f.shape})))
+        .collect();
+    let lengths: Vec<usize> = ds.episodes.iter().map(|e| e.length).collect();
+    let v = json!({
+        "path": ds.root,
+        "codebase_version": ds.info.codebase_version,
+        "robot_type": ds.info.robot_type,
+        "fps": ds.info.fps,
+        "episodes": ds.episodes.len(),
+        "frames": ds.num_frames(),
+        "episode_lengths": lengths,
+        "cameras": ds.camera_keys(),
+        "tasks": ds.tasks,
+        "features": features,
+        "has_stats": ds.stats.is_some(),
+    });
+    Ok(
+        serde_json::to_string_pretty(&v).map_err(|e| crate::DataError::Invalid(e.to_string()))?
+            + "\n",
+    )
+}
+
+pub fn info_text(ds: &LeRobotDataset) -> String {
+    let mut s = String::new();
+    let lengths: Vec<usize> = ds.episodes.iter().map(|e| e.length).collect();
+    let (min, max) = (
+        lengths.iter().min().copied().unwrap_or(0),
+        lengths.iter().max().copied().unwrap_or(0),
+    );
+    let _ = writeln!(s, "dataset   {}", ds.root.display());
+    let _ = writeln!(s, "version   {}", ds.info.codebase_version);
+    if let Some(r) = &ds.info.robot_type {
+        let _ = writeln!(s, "robot     {r}");
+    }
+    let _ = writeln!(s, "fps       {}", ds.info.fps);
+    let _ = writeln!(
+        s,
+        "episodes  {} (length {min}..{max}, {:.1} s of data)",
+        ds.episodes.len(),
+        ds.num_frames() as f64 / ds.info.fps
+    );
+    let _ = writeln!(s, "frames    {}", ds.num_frames());
+    let _ = writeln!(
+        s,
+        "stats     {}",
+        if ds.stats.is_some() {
+            "meta/stats.json"
+        } else {
+            "none (run `act-data stats --write`)"
+        }
+    );
+    let _ = writeln!(
+        s,
+        "cameras   {}",
+        if ds.camera_keys().is_empty() {
+            "none".into()
+        } else {
+            ds.camera_keys().join(", ")
+        }
+    );
+    let _ = writeln!(s, "tasks");
+    for (i, t) in ds.tasks.iter().enumerate() {
+        let _ = writeln!(s, "  {i:>3}  {t}");
+    }
+    let _ = writeln!(s, "features");
+    for (k, f) in &ds.info.features {
+        let _ = writeln!(
+            s,
+            "  {k:<40} {:<8} {:?}",
+            format!("{:?}", f.dtype).to_lowercase(),
+            f.shape
+        );
+    }
+    s
+}
+
+/// Statistics of every feature; camera frames are decoded one episode at a time.
+pub fn compute_stats(ds: &LeRobotDataset) -> Result<DatasetStats> {
+    let frames = DirectFrames::new(ds, None);
+    crate::stats::compute(ds, &frames)
+}
+
+pub fn stats_text(stats: &DatasetStats) -> String {
+    let mut s = String::new();
+    for (k, f) in &stats.0 {
+        let _ = writeln!(s, "{k} (count {})", f.count);
+        let fmt = |v: &[f64]| {
+            v.iter()
+                .map(|x| format!("{x:9.4}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+        };
+        let _ = writeln!(s, "  mean {}", fmt(&f.mean));
+        let _ = writeln!(s, "  std  {}", fmt(&f.std));
+        let _ = writeln!(s, "  min  {}", fmt(&f.min));
+        let _ = writeln!(s, "  max  {}", fmt(&f.max));
+    }
+    s
+}
+
+pub fn validate_text(r: &Report) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "normalization check of `{}` over {} frames (stored stats)",
+        r.feature, r.frames
+    );
+    let _ = writeln!(
+        s,
+        "{:>4} {:<16} {:>9} {:>8} {:>9}  verdict",
+        "dim", "name", "mean", "std", "in ±3σ"
+    );
+    for d in &r.dims {
+        let _ = writeln!(
+            s,
+            "{:>4} {:<16} {:>+9.4} {:>8.4} {:>8.2}%  {}",
+            d.dim,
+            d.name.as_deref().unwrap_or(""),
+            d.mean,
+            d.std,
+            d.within_3 * 100.0,
+            if d.pass {
+                "ok".to_string()
+            } else {
+                format!("FAIL: {}", d.reasons.join("; "))
+            }
+        );
+    }
+    let failed = r.dims.iter().filter(|d| !d.pass).count();
+    let _ = writeln!(
+        s,
+        "{}",
+        if r.pass {
+            "PASS".to_string()
+        } else {
+            format!("FAIL ({failed} of {} dimensions)", r.dims.len())
+        }
+    );
+    s
+}
+
+/// Writes the sample of frame `index` and returns a summary of what it holds.
+pub fn write_sample(
+    ds: &LeRobotDataset,
+    index: usize,
+    cfg: &ChunkConfig,
+    out: &Path,
+) -> Result<String> {
+    let frames = DirectFrames::new(ds, None);
+    let sample = build_sample(ds, &frames, index, cfg)?;
+    let task = task_of(ds, index);
+    write_safetensors(out, &sample, task)?;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "wrote {} (frame {index}, task {:?})",
+        out.display(),
+        task.unwrap_or("")
+    );
+    for (k, t) in &sample {
+        let dtype = match &t.data {
+            HostData::F32(_) => "f32",
+            HostData::I64(_) => "i64",
+            HostData::Bool(v) => {
+                let pads = v.iter().filter(|&&b| b).count();
+                let _ = writeln!(s, "  {k:<40} bool {:?} ({pads} padded)", t.shape);
+                continue;
+            }
+        };
+        let _ = writeln!(s, "  {k:<40} {dtype}  {:?}", t.shape);
+    }
+    Ok(s)
+}

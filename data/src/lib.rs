@@ -1,0 +1,30 @@
+//! act-data: LeRobot datasets for ACT.
+//!
+//! - [`LeRobotDataset`] reads v3.0 and v2.1 datasets (metadata, the frame table, camera frames
+//!   from mp4 through ffmpeg or from PNG inside the parquet).
+//! - [`writer::DatasetWriter`] writes v3.0 datasets from episodes held in memory.
+//! - [`stats`] computes and stores normalization statistics the way LeRobot does.
+//! - [`chunk`] and [`sample`] build the training sample of a frame: observations, the action chunk
+//!   and `action_is_pad`, under LeRobot's batch key names.
+//! - [`cache::FrameCache`] decodes camera frames once into a memory-mapped store.
+//! - [`batch::BatchLoader`] stacks samples into batches on worker threads, in a seeded order.
+
+pub mod batch;
+pub mod cache;
+pub mod chunk;
+pub mod cli;
+pub mod dataset;
+pub mod error;
+pub mod info;
+pub mod plot;
+pub mod sample;
+pub mod stats;
+pub mod table;
+pub mod validate;
+pub mod video;
+pub mod writer;
+
+pub use dataset::{Episode, LeRobotDataset};
+pub use error::{DataError, Result};
+pub use info::{DatasetInfo, Dtype, Feature};
+pub use stats::{DatasetStats, FeatureStats};

@@ -1,0 +1,151 @@
+//! The act-data command on the committed fixtures.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../tests/fixtures")
+        .join(name)
+}
+
+fn act_data(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_act-data"))
+        .args(args)
+        .output()
+        .expect("runs")
+}
+
+fn copy(name: &str) -> (tempfile::TempDir, PathBuf) {
+    let tmp = tempfile::tempdir().unwrap();
+    let dst = tmp.path().join(name);
+    let st = Command::new("cp")
+        .arg("-r")
+        .arg(fixture(name))
+        .arg(&dst)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    (tmp, dst)
+}
+
+#[test]
+fn info_json_reports_the_dataset() {
+    let out = act_data(&["info", fixture("v30_mixed").to_str().unwrap(), "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["codebase_version"], "v3.0");
+    assert_eq!(v["episodes"], 3);
+    assert_eq!(v["frames"], 39);
+    assert_eq!(v["fps"], 10.0);
+    assert_eq!(
+        v["cameras"],
+        serde_json::json!(["observation.images.top", "observation.images.wrist"])
+    );
+    assert_eq!(
+        v["tasks"],
+        serde_json::json!(["pick the cube", "place the cube"])
+    );
+    let text = act_data(&["info", fixture("v21_video").to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&text.stdout).contains("v2.1"));
+}
+
+#[test]
+fn stats_write_then_validate_passes_and_a_wrong_stat_fails() {
+    let (_t, dir) = copy("v30_state");
+    let d = dir.to_str().unwrap();
+    let out = act_data(&["stats", d, "--write"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = act_data(&["validate", d]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}");
+    assert!(text.contains("PASS"), "{text}");
+    // Shift one stored mean: that dimension must fail, and the exit code say so.
+    let p = dir.join("meta/stats.json");
+    let mut s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    let m = s["action"]["mean"][3].as_f64().unwrap();
+    s["action"]["mean"][3] = serde_json::json!(m + 0.5);
+    std::fs::write(&p, s.to_string()).unwrap();
+    let out = act_data(&["validate", d, "--json"]);
+    assert_eq!(out.status.code(), Some(1));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["pass"], false);
+    assert_eq!(r["dims"][3]["pass"], false);
+    assert_eq!(r["dims"][2]["pass"], true);
+}
+
+#[test]
+fn sample_writes_the_training_sample() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out_path = tmp.path().join("s.safetensors");
+    let out = act_data(&[
+        "sample",
+        fixture("v30_mixed").to_str().unwrap(),
+        "--index",
+        "15",
+        "--chunk-size",
+        "10",
+        "--out",
+        out_path.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let bytes = std::fs::read(&out_path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    assert_eq!(st.tensor("action").unwrap().shape(), &[10, 6]);
+    // Frame 15 is frame 3 of episode 1 (7 frames): actions 3..6 are real, 4 more are padding.
+    let pad = st.tensor("action_is_pad").unwrap();
+    assert_eq!(pad.data(), &[0, 0, 0, 0, 1, 1, 1, 1, 1, 1]);
+    assert_eq!(
+        st.tensor("observation.images.top").unwrap().shape(),
+        &[3, 64, 80]
+    );
+    assert_eq!(
+        st.tensor("observation.images.wrist").unwrap().shape(),
+        &[3, 32, 40]
+    );
+}
+
+#[test]
+fn plot_writes_a_png() {
+    let tmp = tempfile::tempdir().unwrap();
+    let png = tmp.path().join("chunks.png");
+    let out = act_data(&[
+        "plot",
+        fixture("v30_mixed").to_str().unwrap(),
+        "--episode",
+        "2",
+        "--chunks",
+        "3",
+        "--chunk-size",
+        "8",
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let img = image::open(&png).unwrap();
+    assert!(img.width() >= 800 && img.height() >= 400);
+}
+
+#[test]
+fn errors_name_the_file_and_exit_nonzero() {
+    let out = act_data(&["info", "/nonexistent/dataset"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/dataset/meta/info.json"));
+}

@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# The main job until training lands: inspect, check and sample the bundled LeRobot datasets with
+# act-data, leaving the results in out/main-job/.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup-system.sh
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/act-rs/target}"
+cargo build -p act-data --bin act-data
+bin="$CARGO_TARGET_DIR/debug/act-data"
+out=out/main-job
+mkdir -p "$out"
+ds=tests/fixtures/v30_mixed
+set -x
+"$bin" info "$ds"
+"$bin" info "$ds" --json > "$out/info.json"
+"$bin" stats "$ds" --json > "$out/stats.json"
+"$bin" validate tests/fixtures/v30_state
+"$bin" sample "$ds" --index 15 --chunk-size 10 --out "$out/sample-15.safetensors"
+"$bin" plot "$ds" --episode 2 --chunks 3 --chunk-size 8 --out "$out/chunks.png"
+set +x
+echo "main job done: results in $out/"

@@ -1,0 +1,161 @@
+//! Damaged datasets give errors that name the file and the field, never a panic or a silent pass.
+
+mod common;
+
+use std::path::Path;
+use std::sync::Arc;
+
+use act_data::LeRobotDataset;
+use act_data::table::{read_parquet, write_parquet};
+use arrow::array::{
+    Array, ArrayRef, AsArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch,
+};
+use arrow::datatypes::{Float32Type, Int64Type};
+use common::copy_fixture;
+
+fn open_err(dir: &Path) -> String {
+    match LeRobotDataset::open(dir) {
+        Ok(_) => panic!("{} opened, but it is damaged", dir.display()),
+        Err(e) => e.to_string(),
+    }
+}
+
+/// Rewrites one column of a parquet file.
+fn rewrite(path: &Path, column: &str, f: impl Fn(&ArrayRef) -> ArrayRef) {
+    let batch = read_parquet(path).unwrap();
+    let schema = batch.schema();
+    let cols: Vec<ArrayRef> = schema
+        .fields()
+        .iter()
+        .zip(batch.columns())
+        .map(|(field, c)| {
+            if field.name() == column {
+                f(c)
+            } else {
+                c.clone()
+            }
+        })
+        .collect();
+    write_parquet(path, &RecordBatch::try_new(schema.clone(), cols).unwrap()).unwrap();
+}
+
+fn first_data_file(dir: &Path) -> std::path::PathBuf {
+    dir.join("data/chunk-000/file-000.parquet")
+}
+
+#[test]
+fn truncated_parquet_names_the_file() {
+    let (_t, dir) = copy_fixture("v30_state");
+    let f = first_data_file(&dir);
+    let bytes = std::fs::read(&f).unwrap();
+    std::fs::write(&f, &bytes[..bytes.len() / 2]).unwrap();
+    let e = open_err(&dir);
+    assert!(
+        e.contains("file-000.parquet") && e.contains("parquet"),
+        "{e}"
+    );
+}
+
+#[test]
+fn missing_info_json_names_the_file() {
+    let (_t, dir) = copy_fixture("v30_state");
+    std::fs::remove_file(dir.join("meta/info.json")).unwrap();
+    let e = open_err(&dir);
+    assert!(e.contains("meta/info.json"), "{e}");
+}
+
+#[test]
+fn shape_disagreeing_with_info_json_names_file_and_field() {
+    let (_t, dir) = copy_fixture("v30_state");
+    let p = dir.join("meta/info.json");
+    let mut info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    info["features"]["action"]["shape"] = serde_json::json!([15]);
+    std::fs::write(&p, serde_json::to_string(&info).unwrap()).unwrap();
+    let e = open_err(&dir);
+    assert!(
+        e.contains("file-000.parquet") && e.contains("`action`") && e.contains("15"),
+        "{e}"
+    );
+}
+
+#[test]
+fn nan_action_names_file_field_and_row() {
+    let (_t, dir) = copy_fixture("v30_state");
+    let f = first_data_file(&dir);
+    rewrite(&f, "action", |c| {
+        let l: &FixedSizeListArray = c.as_fixed_size_list();
+        let mut v: Vec<f32> = l.values().as_primitive::<Float32Type>().values().to_vec();
+        v[3 * 14 + 2] = f32::NAN;
+        let field = match l.data_type() {
+            arrow::datatypes::DataType::FixedSizeList(f, _) => f.clone(),
+            _ => unreachable!(),
+        };
+        Arc::new(FixedSizeListArray::new(
+            field,
+            14,
+            Arc::new(Float32Array::from(v)),
+            None,
+        ))
+    });
+    let e = open_err(&dir);
+    assert!(
+        e.contains("file-000.parquet")
+            && e.contains("`action`")
+            && e.contains("NaN")
+            && e.contains("row 3"),
+        "{e}"
+    );
+}
+
+#[test]
+fn non_monotonic_timestamps_name_episode_and_frame() {
+    let (_t, dir) = copy_fixture("v30_state");
+    let f = first_data_file(&dir);
+    rewrite(&f, "timestamp", |c| {
+        let mut v: Vec<f32> = c.as_primitive::<Float32Type>().values().to_vec();
+        v.swap(4, 5);
+        Arc::new(Float32Array::from(v))
+    });
+    let e = open_err(&dir);
+    assert!(
+        e.contains("file-000.parquet") && e.contains("`timestamp`") && e.contains("episode 0"),
+        "{e}"
+    );
+}
+
+#[test]
+fn episode_pointing_past_the_data_names_the_episode_table() {
+    let (_t, dir) = copy_fixture("v30_state");
+    let f = dir.join("meta/episodes/chunk-000/file-000.parquet");
+    let bump = |c: &ArrayRef| -> ArrayRef {
+        let mut v: Vec<i64> = c.as_primitive::<Int64Type>().values().to_vec();
+        let last = v.len() - 1;
+        v[last] += 5;
+        Arc::new(Int64Array::from(v))
+    };
+    rewrite(&f, "dataset_to_index", bump);
+    rewrite(&f, "length", bump);
+    let e = open_err(&dir);
+    assert!(
+        e.contains("meta/episodes") && e.contains("`dataset_to_index`") && e.contains("episode 1"),
+        "{e}"
+    );
+}
+
+#[test]
+fn missing_stats_entry_is_an_error_not_a_pass_through() {
+    let (_t, dir) = copy_fixture("v30_state");
+    let p = dir.join("meta/stats.json");
+    let mut stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    stats.as_object_mut().unwrap().remove("action");
+    std::fs::write(&p, serde_json::to_string(&stats).unwrap()).unwrap();
+    let ds = LeRobotDataset::open(&dir).unwrap();
+    let e = act_data::validate::check(&ds, "action")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("stats.json") && e.contains("`action`"), "{e}");
+    let stats = ds.stats.as_ref().unwrap();
+    assert!(!stats.0.is_empty() && !stats.0.contains_key("action"));
+}
