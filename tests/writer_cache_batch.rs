@@ -13,6 +13,7 @@ use act_data::cache::FrameCache;
 use act_data::chunk::ChunkConfig;
 use act_data::sample::{DirectFrames, FrameSource};
 use act_data::stats::sample_indices;
+use act_data::video::Codec;
 use act_data::writer::{DatasetWriter, EpisodeData, ImageStorage, WriterConfig};
 use act_data::{Dtype, Feature, LeRobotDataset};
 use common::fixtures;
@@ -22,13 +23,7 @@ const H: usize = 64;
 const W: usize = 72;
 
 fn feature(dtype: Dtype, shape: &[usize]) -> Feature {
-    Feature {
-        dtype,
-        shape: shape.to_vec(),
-        names: serde_json::Value::Null,
-        info: None,
-        fps: None,
-    }
+    Feature::new(dtype, shape)
 }
 
 fn gradient(ep: usize, t: usize, h: usize, w: usize) -> Vec<u8> {
@@ -73,7 +68,7 @@ fn episode(ep: usize, len: usize) -> EpisodeData {
     }
 }
 
-fn config(storage: ImageStorage) -> WriterConfig {
+fn config(storage: ImageStorage, codec: Codec) -> WriterConfig {
     let mut features = IndexMap::new();
     features.insert(
         "observation.state".to_string(),
@@ -90,14 +85,15 @@ fn config(storage: ImageStorage) -> WriterConfig {
     );
     let mut c = WriterConfig::new(25.0, features);
     c.image_storage = storage;
+    c.codec = codec;
     // Tiny shards, so the round trip covers several data and video files.
     c.data_files_size_in_mb = 0.001;
     c.video_files_size_in_mb = 0.004;
     c
 }
 
-fn write(dir: &Path, storage: ImageStorage, lengths: &[usize]) -> LeRobotDataset {
-    let mut w = DatasetWriter::create(dir, config(storage)).unwrap();
+fn write(dir: &Path, storage: ImageStorage, codec: Codec, lengths: &[usize]) -> LeRobotDataset {
+    let mut w = DatasetWriter::create(dir, config(storage, codec)).unwrap();
     for (e, &n) in lengths.iter().enumerate() {
         w.add_episode(episode(e, n)).unwrap();
     }
@@ -105,10 +101,10 @@ fn write(dir: &Path, storage: ImageStorage, lengths: &[usize]) -> LeRobotDataset
     LeRobotDataset::open(path).unwrap()
 }
 
-fn check_round_trip(storage: ImageStorage) {
+fn check_round_trip(storage: ImageStorage, codec: Codec) {
     let tmp = tempfile::tempdir().unwrap();
     let lengths = [9, 14, 6];
-    let ds = write(&tmp.path().join("ds"), storage, &lengths);
+    let ds = write(&tmp.path().join("ds"), storage, codec, &lengths);
     assert_eq!(ds.num_frames(), 29);
     assert_eq!(ds.tasks, vec!["pick", "place"]);
     assert_eq!(
@@ -177,7 +173,8 @@ fn check_round_trip(storage: ImageStorage) {
     let files: std::collections::BTreeSet<_> =
         ds.episodes.iter().map(|e| e.data_file.clone()).collect();
     assert!(files.len() > 1, "data sharded: {files:?}");
-    if storage == ImageStorage::Video {
+    // Shard limits are set for the AV1 sizes of these frames.
+    if storage == ImageStorage::Video && codec == Codec::Av1 {
         let vids: std::collections::BTreeSet<_> = ds
             .episodes
             .iter()
@@ -197,19 +194,24 @@ fn check_round_trip(storage: ImageStorage) {
 
 #[test]
 fn written_video_dataset_reads_back() {
-    check_round_trip(ImageStorage::Video);
+    check_round_trip(ImageStorage::Video, Codec::Av1);
+}
+
+#[test]
+fn written_h264_dataset_reads_back() {
+    check_round_trip(ImageStorage::Video, Codec::H264);
 }
 
 #[test]
 fn written_png_dataset_reads_back_exactly() {
-    check_round_trip(ImageStorage::Png);
+    check_round_trip(ImageStorage::Png, Codec::Av1);
 }
 
 #[test]
 fn writer_rejects_nan_and_bad_shapes_and_never_overwrites() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("ds");
-    let mut w = DatasetWriter::create(&dir, config(ImageStorage::Png)).unwrap();
+    let mut w = DatasetWriter::create(&dir, config(ImageStorage::Png, Codec::Av1)).unwrap();
     let mut bad = episode(0, 5);
     bad.numeric.get_mut("action").unwrap()[7] = f32::NAN;
     let e = w.add_episode(bad).unwrap_err().to_string();
@@ -224,7 +226,7 @@ fn writer_rejects_nan_and_bad_shapes_and_never_overwrites() {
         "an unfinished dataset never appears at its destination"
     );
     std::fs::create_dir_all(&dir).unwrap();
-    assert!(DatasetWriter::create(&dir, config(ImageStorage::Png)).is_err());
+    assert!(DatasetWriter::create(&dir, config(ImageStorage::Png, Codec::Av1)).is_err());
 }
 
 #[test]

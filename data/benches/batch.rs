@@ -1,7 +1,9 @@
 //! Batch assembly from the frame cache: samples per second at batch 8, chunk 100, for one
 //! 480x640 camera and for 96x128 (ALOHA-like: 14-D state and action, 4 episodes of 100 frames).
 //!
-//!     cargo bench -p act-data --bench batch
+//!     cargo bench -p act-data --bench batch --profile dev
+//!
+//! (`--profile dev` reuses the test build: every crate there is compiled at opt-level 3.)
 //!
 //! The datasets are written once with act-data's writer (AV1 video) under
 //! $CARGO_TARGET_DIR/bench-data/ and kept, so LeRobot's DataLoader can be timed on the very same
@@ -29,13 +31,7 @@ fn bench_dir() -> PathBuf {
 }
 
 fn make(dir: &Path, h: usize, w: usize) -> anyhow::Result<()> {
-    let f = |dtype, shape: &[usize]| Feature {
-        dtype,
-        shape: shape.to_vec(),
-        names: serde_json::Value::Null,
-        info: None,
-        fps: None,
-    };
+    let f = Feature::new;
     let mut features = indexmap::IndexMap::new();
     features.insert("observation.state".to_string(), f(Dtype::Float32, &[14]));
     features.insert("action".to_string(), f(Dtype::Float32, &[14]));

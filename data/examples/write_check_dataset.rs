@@ -25,13 +25,7 @@ fn main() -> anyhow::Result<()> {
         ("written_video", ImageStorage::Video),
         ("written_png", ImageStorage::Png),
     ] {
-        let f = |dtype, shape: &[usize]| Feature {
-            dtype,
-            shape: shape.to_vec(),
-            names: serde_json::Value::Null,
-            info: None,
-            fps: None,
-        };
+        let f = Feature::new;
         let mut features = indexmap::IndexMap::new();
         features.insert("observation.state".to_string(), f(Dtype::Float32, &[5]));
         features.insert("action".to_string(), f(Dtype::Float32, &[5]));

@@ -185,11 +185,12 @@ pub fn write_sample(
         let dtype = match &t.data {
             HostData::F32(_) => "f32",
             HostData::I64(_) => "i64",
-            HostData::Bool(v) => {
+            HostData::Bool(v) if k.ends_with("_is_pad") => {
                 let pads = v.iter().filter(|&&b| b).count();
                 let _ = writeln!(s, "  {k:<40} bool {:?} ({pads} padded)", t.shape);
                 continue;
             }
+            HostData::Bool(_) => "bool",
         };
         let _ = writeln!(s, "  {k:<40} {dtype}  {:?}", t.shape);
     }

@@ -282,6 +282,20 @@ impl LeRobotDataset {
         }
     }
 
+    /// A numeric feature's column, or an error naming info.json and the feature.
+    pub fn numeric_feature(&self, key: &str) -> Result<&NumericColumn> {
+        self.numeric.get(key).ok_or_else(|| {
+            DataError::field(
+                self.root.join("meta/info.json"),
+                key,
+                format!(
+                    "no such numeric feature (has {:?})",
+                    self.numeric.keys().collect::<Vec<_>>()
+                ),
+            )
+        })
+    }
+
     /// The episode that holds global frame `index`.
     pub fn episode_of(&self, index: usize) -> Result<&Episode> {
         let e = *self.episode_index.get(index).ok_or_else(|| {

@@ -62,6 +62,17 @@ pub struct Feature {
 }
 
 impl Feature {
+    /// A feature with no axis names and no extra info (the writer fills camera info in).
+    pub fn new(dtype: Dtype, shape: &[usize]) -> Self {
+        Self {
+            dtype,
+            shape: shape.to_vec(),
+            names: Value::Null,
+            info: None,
+            fps: None,
+        }
+    }
+
     /// Number of scalars one frame of this feature holds.
     pub fn numel(&self) -> usize {
         self.shape.iter().product()

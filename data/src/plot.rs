@@ -38,9 +38,9 @@ const PALETTE: [RGBColor; 6] = [
     RGBColor(140, 86, 75),
 ];
 
-/// Plots the first `chunks` action chunks of `episode` (chunk k starts at frame k*chunk_size;
-/// a chunk running past the episode end shows its padded part dashed... as the repeated last
-/// action, the way training sees it) and writes a PNG to `out`.
+/// Plots the first `chunks` action chunks of `episode` and writes a PNG to `out`. Chunk k starts
+/// at frame k*chunk_size, as the action queue executes them; the part of a chunk past the episode
+/// end is drawn thin, as the repeated last action that training sees there (`action_is_pad`).
 pub fn plot_chunks(
     ds: &LeRobotDataset,
     frames: &dyn FrameSource,
@@ -57,13 +57,7 @@ pub fn plot_chunks(
             ds.episodes.len()
         ))
     })?;
-    let col = ds.numeric.get(key).ok_or_else(|| {
-        DataError::field(
-            ds.root.join("meta/info.json"),
-            key,
-            "no such numeric feature",
-        )
-    })?;
+    let col = ds.numeric_feature(key)?;
     let names = dim_names(&ds.info.features[key].names);
     let cams = ds.camera_keys();
     let dim = col.dim;

@@ -69,32 +69,8 @@ impl<'a> Columns<'a> {
         let a = self.get(name)?;
         let a = unwrap_singleton_list(a);
         check_no_nulls(self, name, a.as_ref())?;
-        Ok(match a.data_type() {
-            DataType::Float32 => a
-                .as_primitive::<Float32Type>()
-                .values()
-                .iter()
-                .map(|&v| v as f64)
-                .collect(),
-            DataType::Float64 => a.as_primitive::<Float64Type>().values().to_vec(),
-            DataType::Int64 => a
-                .as_primitive::<Int64Type>()
-                .values()
-                .iter()
-                .map(|&v| v as f64)
-                .collect(),
-            DataType::Int32 => a
-                .as_primitive::<Int32Type>()
-                .values()
-                .iter()
-                .map(|&v| v as f64)
-                .collect(),
-            DataType::Boolean => {
-                let b: &BooleanArray = a.as_boolean();
-                (0..b.len()).map(|i| b.value(i) as u8 as f64).collect()
-            }
-            t => return Err(self.err(name, format!("expected a number, found {t}"))),
-        })
+        numbers_f64(&a)
+            .ok_or_else(|| self.err(name, format!("expected a number, found {}", a.data_type())))
     }
 
     pub fn scalars_i64(&self, name: &str) -> Result<Vec<i64>> {
@@ -166,29 +142,11 @@ impl<'a> Columns<'a> {
         check_no_nulls(self, name, values.as_ref())?;
         let out: Vec<f32> = match values.data_type() {
             DataType::Float32 => values.as_primitive::<Float32Type>().values().to_vec(),
-            DataType::Float64 => values
-                .as_primitive::<Float64Type>()
-                .values()
-                .iter()
-                .map(|&v| v as f32)
+            t => numbers_f64(&values)
+                .ok_or_else(|| self.err(name, format!("expected numbers, found {t}")))?
+                .into_iter()
+                .map(|v| v as f32)
                 .collect(),
-            DataType::Int64 => values
-                .as_primitive::<Int64Type>()
-                .values()
-                .iter()
-                .map(|&v| v as f32)
-                .collect(),
-            DataType::Int32 => values
-                .as_primitive::<Int32Type>()
-                .values()
-                .iter()
-                .map(|&v| v as f32)
-                .collect(),
-            DataType::Boolean => {
-                let b: &BooleanArray = values.as_boolean();
-                (0..b.len()).map(|i| b.value(i) as u8 as f32).collect()
-            }
-            t => return Err(self.err(name, format!("expected numbers, found {t}"))),
         };
         if out.len() != width * self.len() {
             return Err(self.err(
@@ -264,6 +222,36 @@ impl<'a> Columns<'a> {
         }
         Err(self.err(name, "image `bytes` is not binary"))
     }
+}
+
+/// The values of a primitive numeric (or boolean, as 0/1) array as f64; None for other types.
+fn numbers_f64(a: &ArrayRef) -> Option<Vec<f64>> {
+    Some(match a.data_type() {
+        DataType::Float32 => a
+            .as_primitive::<Float32Type>()
+            .values()
+            .iter()
+            .map(|&v| v as f64)
+            .collect(),
+        DataType::Float64 => a.as_primitive::<Float64Type>().values().to_vec(),
+        DataType::Int64 => a
+            .as_primitive::<Int64Type>()
+            .values()
+            .iter()
+            .map(|&v| v as f64)
+            .collect(),
+        DataType::Int32 => a
+            .as_primitive::<Int32Type>()
+            .values()
+            .iter()
+            .map(|&v| v as f64)
+            .collect(),
+        DataType::Boolean => {
+            let b: &BooleanArray = a.as_boolean();
+            (0..b.len()).map(|i| b.value(i) as u8 as f64).collect()
+        }
+        _ => return None,
+    })
 }
 
 fn check_no_nulls(cols: &Columns, name: &str, a: &dyn Array) -> Result<()> {

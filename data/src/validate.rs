@@ -43,13 +43,7 @@ pub fn check(ds: &LeRobotDataset, key: &str) -> Result<Report> {
         )
     })?;
     let s = stats.require(key, &stats_path)?;
-    let col = ds.numeric.get(key).ok_or_else(|| {
-        DataError::field(
-            ds.root.join("meta/info.json"),
-            key,
-            "no such numeric feature",
-        )
-    })?;
+    let col = ds.numeric_feature(key)?;
     if s.mean.len() != col.dim || s.std.len() != col.dim {
         return Err(DataError::field(
             &stats_path,

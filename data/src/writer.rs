@@ -20,7 +20,7 @@ use arrow::buffer::OffsetBuffer;
 use arrow::datatypes::{DataType, Field, Fields, Schema};
 use indexmap::IndexMap;
 use parquet::arrow::ArrowWriter;
-use serde_json::{Value, json};
+use serde_json::json;
 
 use crate::error::{DataError, Result, write_atomic};
 use crate::info::{
@@ -214,16 +214,7 @@ impl DatasetWriter {
             ("index", Dtype::Int64),
             ("task_index", Dtype::Int64),
         ] {
-            features.insert(
-                k.into(),
-                Feature {
-                    dtype: dt,
-                    shape: vec![1],
-                    names: Value::Null,
-                    info: None,
-                    fps: None,
-                },
-            );
+            features.insert(k.into(), Feature::new(dt, &[1]));
         }
         let schema = Arc::new(data_schema(&features));
         Ok(Self {
