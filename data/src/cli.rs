@@ -196,3 +196,111 @@ pub fn write_sample(
     }
     Ok(s)
 }
+
+/// Where `act-data audit` leaves its report: beside the dataset, `DATASET.audit.json`.
+pub fn beside(root: &Path, suffix: &str) -> std::path::PathBuf {
+    let name = root
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "dataset".into());
+    root.with_file_name(format!("{name}.{suffix}"))
+}
+
+fn pretty<T: serde::Serialize>(v: &T) -> Result<String> {
+    serde_json::to_string_pretty(v).map_err(|e| crate::DataError::Invalid(e.to_string()))
+}
+
+/// `act-data audit`: prints the table (or JSON), writes the report beside the dataset and, with
+/// `fix`, the repaired dataset with its repair report beside it. Returns whether an episode was
+/// flagged and left unfixed.
+pub fn audit(
+    ds: &LeRobotDataset,
+    cfg: &crate::audit::AuditConfig,
+    json: bool,
+    fix: Option<&Path>,
+    resample: Option<f64>,
+) -> Result<bool> {
+    let report = crate::audit::audit_dataset(ds, cfg);
+    let path = beside(&ds.root, "audit.json");
+    match crate::error::write_atomic(&path, pretty(&report)?.as_bytes()) {
+        Ok(()) => tracing::info!("audit report: {}", path.display()),
+        Err(e) => tracing::warn!("could not write the audit report: {e}"),
+    }
+    if json {
+        println!("{}", report.to_json());
+    } else {
+        print!("{}", report.table());
+    }
+    let Some(out) = fix else {
+        return Ok(report.episodes.iter().any(|a| !a.flags.is_empty()));
+    };
+    let (repair, _) = crate::repair::repair(ds, out, cfg, resample)?;
+    let rpath = beside(out, "repair.json");
+    crate::error::write_atomic(&rpath, pretty(&repair)?.as_bytes())?;
+    if !json {
+        for e in &repair.episodes {
+            let what = match &e.outcome {
+                crate::repair::Outcome::Kept => "kept".to_string(),
+                crate::repair::Outcome::Repaired { inserted } => {
+                    format!("repaired (filled frames {inserted:?})")
+                }
+                crate::repair::Outcome::Resampled {
+                    from_frames,
+                    to_frames,
+                } => {
+                    format!("resampled {from_frames} -> {to_frames} frames")
+                }
+                crate::repair::Outcome::Rejected { reason } => format!("rejected: {reason}"),
+            };
+            println!("episode {:>4}: {what}", e.episode_index);
+        }
+        println!(
+            "wrote {} at {} Hz: {} kept, {} repaired, {} resampled, {} rejected; report {}",
+            repair.output.display(),
+            repair.fps,
+            repair.kept,
+            repair.repaired,
+            repair.resampled,
+            repair.rejected,
+            rpath.display()
+        );
+    }
+    Ok(false)
+}
+
+/// `act-data convert --from aloha-hdf5`.
+#[cfg(feature = "hdf5")]
+pub fn convert_aloha(
+    input: &Path,
+    output: &Path,
+    fps: Option<f64>,
+    task: String,
+    png: bool,
+) -> Result<String> {
+    let cfg = crate::aloha::ConvertConfig {
+        fps,
+        task,
+        image_storage: if png {
+            crate::writer::ImageStorage::Png
+        } else {
+            crate::writer::ImageStorage::Video
+        },
+    };
+    let r = crate::aloha::convert(input, output, &cfg)?;
+    Ok(format!(
+        "wrote {}: {} episodes, {} frames at {} fps, cameras {:?}{}\n",
+        r.output.display(),
+        r.episodes,
+        r.frames,
+        r.fps,
+        r.cameras,
+        r.sim.map(|s| format!(", sim={s}")).unwrap_or_default()
+    ))
+}
+
+#[cfg(not(feature = "hdf5"))]
+pub fn convert_aloha(_: &Path, _: &Path, _: Option<f64>, _: String, _: bool) -> Result<String> {
+    Err(crate::DataError::Invalid(
+        "act-data was built without the `hdf5` feature; rebuild with it (needs libhdf5-dev)".into(),
+    ))
+}

@@ -304,9 +304,10 @@ impl LeRobotDataset {
                 self.num_frames()
             ))
         })?;
-        self.episodes
-            .iter()
-            .find(|ep| ep.episode_index as i64 == e)
+        // Opening checked that episodes are numbered by position.
+        usize::try_from(e)
+            .ok()
+            .and_then(|e| self.episodes.get(e))
             .ok_or_else(|| {
                 DataError::Invalid(format!(
                     "frame {index} names episode {e}, which the episode table lacks"

@@ -57,7 +57,11 @@ pub struct Feature {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub info: Option<Value>,
     /// v2.1 writers sometimes store fps on the feature itself.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        serialize_with = "opt_whole_as_int"
+    )]
     pub fps: Option<f64>,
 }
 
@@ -115,6 +119,7 @@ pub struct DatasetInfo {
     pub data_files_size_in_mb: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub video_files_size_in_mb: Option<f64>,
+    #[serde(serialize_with = "whole_as_int")]
     pub fps: f64,
     #[serde(default)]
     pub splits: BTreeMap<String, String>,
@@ -239,6 +244,23 @@ impl DatasetInfo {
             Some(key),
         ))
     }
+}
+
+/// A JSON number that is an integer when `v` is whole, as Python writes `fps: 50`.
+pub fn json_number(v: f64) -> Value {
+    if v.fract() == 0.0 && v.abs() < 1e15 {
+        Value::from(v as i64)
+    } else {
+        Value::from(v)
+    }
+}
+
+fn whole_as_int<S: serde::Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+    json_number(*v).serialize(s)
+}
+
+fn opt_whole_as_int<S: serde::Serializer>(v: &Option<f64>, s: S) -> Result<S::Ok, S::Error> {
+    v.map(json_number).serialize(s)
 }
 
 /// Fills Python format templates of the form `{name:03d}` / `{name}` as LeRobot's path templates use.

@@ -8,15 +8,23 @@
 //!   and `action_is_pad`, under LeRobot's batch key names.
 //! - [`cache::FrameCache`] decodes camera frames once into a memory-mapped store.
 //! - [`batch::BatchLoader`] stacks samples into batches on worker threads, in a seeded order.
+//! - [`audit`] checks timestamps (jitter, gaps, counts, drift); [`repair`] fixes or rejects
+//!   episodes into a new dataset; `aloha` (feature `hdf5`) imports ALOHA HDF5 episodes; [`card`]
+//!   writes the dataset card.
 
+#[cfg(feature = "hdf5")]
+pub mod aloha;
+pub mod audit;
 pub mod batch;
 pub mod cache;
+pub mod card;
 pub mod chunk;
 pub mod cli;
 pub mod dataset;
 pub mod error;
 pub mod info;
 pub mod plot;
+pub mod repair;
 pub mod sample;
 pub mod stats;
 pub mod table;

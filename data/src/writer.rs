@@ -22,10 +22,12 @@ use indexmap::IndexMap;
 use parquet::arrow::ArrowWriter;
 use serde_json::json;
 
+use crate::audit::{AuditConfig, AuditReport};
+use crate::chunk::ChunkConfig;
 use crate::error::{DataError, Result, write_atomic};
 use crate::info::{
     DATA_PATH_V30, DEFAULT_CHUNKS_SIZE, DEFAULT_DATA_FILE_SIZE_MB, DEFAULT_VIDEO_FILE_SIZE_MB,
-    DatasetInfo, Dtype, Feature, V30, VIDEO_PATH_V30,
+    DatasetInfo, Dtype, Feature, V30, VIDEO_PATH_V30, json_number,
 };
 use crate::stats::{CameraStats, DatasetStats, FeatureStats, QUANTILES, column_stats};
 use crate::video::{self, Codec};
@@ -53,6 +55,8 @@ pub struct WriterConfig {
     pub chunks_size: usize,
     pub data_files_size_in_mb: f64,
     pub video_files_size_in_mb: f64,
+    /// The chunking the dataset card recommends (LeRobot ACT's defaults).
+    pub chunk: ChunkConfig,
 }
 
 impl WriterConfig {
@@ -66,6 +70,7 @@ impl WriterConfig {
             chunks_size: DEFAULT_CHUNKS_SIZE,
             data_files_size_in_mb: DEFAULT_DATA_FILE_SIZE_MB,
             video_files_size_in_mb: DEFAULT_VIDEO_FILE_SIZE_MB,
+            chunk: ChunkConfig::default(),
         }
     }
 }
@@ -194,7 +199,7 @@ impl DatasetWriter {
                         "video.codec": config.codec.info_name(),
                         "video.pix_fmt": "yuv420p",
                         "video.is_depth_map": false,
-                        "video.fps": config.fps,
+                        "video.fps": json_number(config.fps),
                         "video.channels": 3,
                         "has_audio": false,
                     }));
@@ -603,7 +608,8 @@ impl DatasetWriter {
         Ok(())
     }
 
-    /// Writes the metadata (info.json, tasks, episodes, stats.json), then
+    /// Writes the metadata (info.json, tasks, episodes, stats.json) and the dataset card
+    /// (README.md), then
     /// renames the dataset into place. Returns its path.
     pub fn finish(mut self) -> Result<PathBuf> {
         if self.episode_rows.is_empty() {
@@ -614,27 +620,55 @@ impl DatasetWriter {
         for k in keys {
             self.close_video(&k)?;
         }
-        let _ = std::fs::remove_dir_all(self.root().join(".parts"));
         let root = self.root().to_path_buf();
-        let stats = self.global_stats();
+        let _ = std::fs::remove_dir_all(root.join(".parts"));
         let info = self.info();
         let text =
             serde_json::to_string_pretty(&info).map_err(|e| DataError::Invalid(e.to_string()))?;
         write_atomic(&root.join("meta/info.json"), text.as_bytes())?;
+        let stats = self.global_stats();
         stats.save(&root.join("meta/stats.json"))?;
+        let card = crate::card::render(
+            &info,
+            &stats,
+            &self.audit(),
+            &self.config.chunk,
+            &self.tasks,
+        );
+        write_atomic(&root.join("README.md"), card.as_bytes())?;
         crate::table::write_parquet(&root.join("meta/tasks.parquet"), &tasks_batch(&self.tasks)?)?;
-        let episodes = self.episodes_batch()?;
         crate::table::write_parquet(
             &root.join("meta/episodes/chunk-000/file-000.parquet"),
-            &episodes,
+            &self.episodes_batch()?,
         )?;
-        let tmp = std::mem::replace(
-            &mut self.tmp,
-            tempfile::tempdir().map_err(|e| DataError::io(std::env::temp_dir(), e))?,
-        );
-        let kept = tmp.keep();
+        // Only now does the dataset appear at its destination.
+        let kept = self.tmp.keep();
         std::fs::rename(&kept, &self.dest).map_err(|e| DataError::io(&self.dest, e))?;
-        Ok(self.dest.clone())
+        Ok(self.dest)
+    }
+
+    /// The temporal audit of what was written, for the dataset card.
+    fn audit(&self) -> AuditReport {
+        let ts = self
+            .bookkeeping
+            .get("timestamp")
+            .map(Vec::as_slice)
+            .unwrap_or(&[]);
+        let episodes: Vec<Vec<f64>> = self
+            .episode_rows
+            .iter()
+            .map(|r| {
+                ts[r.from..r.from + r.length]
+                    .iter()
+                    .map(|&t| t as f64)
+                    .collect()
+            })
+            .collect();
+        let cfg = AuditConfig {
+            expected_fps: self.config.fps,
+            expected_frames: None,
+        };
+        crate::audit::audit_timestamps(&episodes, &cfg)
     }
 
     fn global_stats(&self) -> DatasetStats {
@@ -670,7 +704,11 @@ impl DatasetWriter {
             fps: self.config.fps,
             splits: BTreeMap::from([("train".to_string(), format!("0:{n_eps}"))]),
             data_path: DATA_PATH_V30.into(),
-            video_path: Some(VIDEO_PATH_V30.into()),
+            video_path: self
+                .features
+                .values()
+                .any(|f| f.dtype == Dtype::Video)
+                .then(|| VIDEO_PATH_V30.into()),
             features: self.features.clone(),
         }
     }

@@ -149,3 +149,47 @@ fn errors_name_the_file_and_exit_nonzero() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/dataset/meta/info.json"));
 }
+
+#[test]
+fn audit_reports_clean_fixture_and_writes_the_report_beside_it() {
+    let (_t, dir) = copy("v30_mixed");
+    let out = act_data(&["audit", dir.to_str().unwrap(), "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["flagged_fraction"], 0.0);
+    assert_eq!(v["episodes"].as_array().unwrap().len(), 3);
+    assert!(dir.with_file_name("v30_mixed.audit.json").exists());
+    // A nominal length the episodes do not have flags them, and the exit code says so.
+    let out = act_data(&["audit", dir.to_str().unwrap(), "--expected-frames", "40"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("count"));
+}
+
+#[test]
+fn convert_aloha_hdf5_writes_a_dataset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out_dir = tmp.path().join("aloha");
+    let out = act_data(&[
+        "convert",
+        "--from",
+        "aloha-hdf5",
+        fixture("aloha_hdf5").to_str().unwrap(),
+        out_dir.to_str().unwrap(),
+        "--task",
+        "transfer the cube",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let info = act_data(&["info", out_dir.to_str().unwrap(), "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&info.stdout).unwrap();
+    assert_eq!(v["frames"], 29);
+    assert_eq!(v["fps"], 50.0);
+    assert_eq!(v["tasks"], serde_json::json!(["transfer the cube"]));
+}

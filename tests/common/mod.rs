@@ -30,33 +30,44 @@ impl Expected {
     }
 }
 
-/// Frame index -> key -> tensor, from an `expected` safetensors file.
-pub fn load_expected(name: &str) -> BTreeMap<usize, BTreeMap<String, Expected>> {
+/// Every tensor of a safetensors fixture by name.
+pub fn load_expected_flat(name: &str) -> BTreeMap<String, Expected> {
     let path = fixtures().join(name);
     let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let st = SafeTensors::deserialize(&bytes).expect("valid safetensors");
+    st.tensors()
+        .into_iter()
+        .map(|(name, view)| (name, to_expected(&view)))
+        .collect()
+}
+
+fn to_expected(view: &safetensors::tensor::TensorView<'_>) -> Expected {
+    let shape = view.shape().to_vec();
+    let d = view.data();
+    match view.dtype() {
+        Dtype::F32 => Expected::F32(
+            shape,
+            d.chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+        ),
+        Dtype::I64 => Expected::I64(
+            shape,
+            d.chunks_exact(8)
+                .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+        ),
+        Dtype::BOOL => Expected::Bool(shape, d.iter().map(|&b| b != 0).collect()),
+        Dtype::U8 => Expected::U8(shape, d.to_vec()),
+        other => panic!("unexpected dtype {other:?}"),
+    }
+}
+
+/// Frame index -> key -> tensor, from an `expected` safetensors file.
+pub fn load_expected(name: &str) -> BTreeMap<usize, BTreeMap<String, Expected>> {
     let mut out: BTreeMap<usize, BTreeMap<String, Expected>> = BTreeMap::new();
-    for (name, view) in st.tensors() {
+    for (name, t) in load_expected_flat(name) {
         let (i, key) = name.split_once('/').expect("i/key");
-        let shape = view.shape().to_vec();
-        let d = view.data();
-        let t = match view.dtype() {
-            Dtype::F32 => Expected::F32(
-                shape,
-                d.chunks_exact(4)
-                    .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-                    .collect(),
-            ),
-            Dtype::I64 => Expected::I64(
-                shape,
-                d.chunks_exact(8)
-                    .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
-                    .collect(),
-            ),
-            Dtype::BOOL => Expected::Bool(shape, d.iter().map(|&b| b != 0).collect()),
-            Dtype::U8 => Expected::U8(shape, d.to_vec()),
-            other => panic!("unexpected dtype {other:?} for {name}"),
-        };
         out.entry(i.parse().expect("frame index"))
             .or_default()
             .insert(key.to_string(), t);

@@ -64,6 +64,47 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Audit every episode's timestamps (jitter, gaps, frame count, drift); with --fix, write a
+    /// repaired copy. Writes the report beside the dataset (DATASET.audit.json). Exits 1 when an
+    /// episode is flagged and nothing was fixed.
+    Audit {
+        dataset: PathBuf,
+        /// Print the report as one JSON object.
+        #[arg(long)]
+        json: bool,
+        /// Expected control frequency (default: the dataset's fps).
+        #[arg(long)]
+        expected_fps: Option<f64>,
+        /// Expected frames per episode, to catch truncated recordings.
+        #[arg(long)]
+        expected_frames: Option<usize>,
+        /// Write a repaired dataset here: 1-2 dropped frames filled in, drifting or broken
+        /// episodes rejected. The source is never touched.
+        #[arg(long)]
+        fix: Option<PathBuf>,
+        /// With --fix: resample every episode to this frequency instead of repairing.
+        #[arg(long, requires = "fix")]
+        resample: Option<f64>,
+    },
+    /// Convert episodes from another format into a LeRobot v3.0 dataset.
+    Convert {
+        /// Source format.
+        #[arg(long = "from", value_enum)]
+        from: SourceFormat,
+        /// Input folder (for aloha-hdf5: episode_N.hdf5 files).
+        input: PathBuf,
+        /// Output dataset directory (must not exist).
+        output: PathBuf,
+        /// Frames per second (default: the files' control_freq, else 50).
+        #[arg(long)]
+        fps: Option<f64>,
+        /// Task description stored with every frame.
+        #[arg(long, default_value = "ALOHA task")]
+        task: String,
+        /// Store cameras as PNG in the parquet instead of mp4.
+        #[arg(long)]
+        png: bool,
+    },
     /// Plot an episode's first action chunks per dimension, with the camera frame at each chunk start.
     Plot {
         dataset: PathBuf,
@@ -79,6 +120,12 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum SourceFormat {
+    /// The original ACT / ALOHA layout: /observations/{qpos,qvel,images/<cam>}, /action.
+    AlohaHdf5,
 }
 
 fn main() -> ExitCode {
@@ -165,6 +212,33 @@ fn run(args: Args) -> Result<ExitCode> {
             };
             let summary = cli::write_sample(&ds, index, &cfg, &out)?;
             print!("{summary}");
+        }
+        Command::Audit {
+            dataset,
+            json,
+            expected_fps,
+            expected_frames,
+            fix,
+            resample,
+        } => {
+            let ds = cli::open(&dataset)?;
+            let cfg = act_data::audit::AuditConfig {
+                expected_fps: expected_fps.unwrap_or(ds.info.fps),
+                expected_frames,
+            };
+            if cli::audit(&ds, &cfg, json, fix.as_deref(), resample)? {
+                return Ok(ExitCode::from(1));
+            }
+        }
+        Command::Convert {
+            from: SourceFormat::AlohaHdf5,
+            input,
+            output,
+            fps,
+            task,
+            png,
+        } => {
+            print!("{}", cli::convert_aloha(&input, &output, fps, task, png)?);
         }
         Command::Plot {
             dataset,
