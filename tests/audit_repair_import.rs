@@ -351,3 +351,57 @@ fn dataset_card_describes_the_dataset() {
         assert!(card.contains(needle), "card lacks {needle:?}:\n{card}");
     }
 }
+
+#[test]
+fn audit_checks_observation_and_action_stream_alignment() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut f = IndexMap::new();
+    for k in [
+        "observation.state",
+        "action",
+        "observation.timestamp",
+        "action.timestamp",
+    ] {
+        let dim = if k.ends_with("timestamp") { 1 } else { 2 };
+        f.insert(k.to_string(), Feature::new(Dtype::Float32, &[dim]));
+    }
+    let mut w = DatasetWriter::create(tmp.path().join("ds"), WriterConfig::new(FPS, f)).unwrap();
+    for (lag, drop) in [(0.004, false), (0.06, false), (0.0, true)] {
+        let mut obs_ts: Vec<f32> = (0..40).map(|i| (i as f64 / FPS) as f32).collect();
+        if drop {
+            obs_ts.remove(20);
+            obs_ts.push((40.0 / FPS) as f32);
+        }
+        let act_ts: Vec<f32> = (0..40).map(|i| (i as f64 / FPS + lag) as f32).collect();
+        w.add_episode(EpisodeData {
+            tasks: vec!["t".into(); 40],
+            numeric: BTreeMap::from([
+                ("observation.state".into(), vec![0.5; 80]),
+                ("action".into(), vec![0.5; 80]),
+                ("observation.timestamp".into(), obs_ts),
+                ("action.timestamp".into(), act_ts),
+            ]),
+            images: BTreeMap::new(),
+            timestamps: None,
+        })
+        .unwrap();
+    }
+    let ds = LeRobotDataset::open(w.finish().unwrap()).unwrap();
+    let r = audit_dataset(
+        &ds,
+        &AuditConfig {
+            expected_fps: FPS,
+            expected_frames: None,
+        },
+    );
+    let misaligned: Vec<bool> = r.alignment.iter().map(|a| a.misaligned).collect();
+    // Episode 2's observation stream skipped a frame: from there on it pairs with the wrong actions.
+    assert_eq!(misaligned, vec![false, true, true]);
+    assert_eq!(r.streams["observation.timestamp"][2].flags, vec![Flag::Gap]);
+    assert!(
+        r.streams["action.timestamp"]
+            .iter()
+            .all(|a| a.flags.is_empty())
+    );
+    assert!(r.table().contains("alignment"));
+}

@@ -259,7 +259,9 @@ pub fn convert(dir: &Path, out: &Path, cfg: &ConvertConfig) -> Result<ConvertRep
     let sim = first.sim;
     let mut frames = 0;
     let mut next = Some(first);
+    let bar = crate::progress::bar(files.len() as u64, "episodes", "converting");
     for (i, path) in files.iter().enumerate() {
+        bar.inc(1);
         let ep = match next.take() {
             Some(ep) => ep,
             None => read_episode(path)?,
@@ -322,6 +324,7 @@ pub fn convert(dir: &Path, out: &Path, cfg: &ConvertConfig) -> Result<ConvertRep
             .map_err(|e| DataError::Invalid(format!("{}: {e}", path.display())))?;
         tracing::debug!(episode = i, file = %path.display(), "converted");
     }
+    bar.finish_and_clear();
     let output = writer.finish()?;
     Ok(ConvertReport {
         output,

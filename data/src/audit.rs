@@ -58,12 +58,29 @@ pub struct EpisodeAudit {
     pub flags: Vec<Flag>,
 }
 
+/// Observation against action timestamps in one episode, where a source records both.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Alignment {
+    pub episode_index: usize,
+    pub mean_offset_s: f64,
+    pub max_offset_s: f64,
+    /// The offset reaches half a control period: actions pair with the wrong observations.
+    pub misaligned: bool,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct AuditReport {
     pub expected_fps: f64,
     pub episodes: Vec<EpisodeAudit>,
     pub flagged_fraction: f64,
     pub mean_interval_s: f64,
+    /// The same checks on extra per-stream timestamp columns (`observation.timestamp`,
+    /// `action.timestamp`, ...), where the dataset has them.
+    #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub streams: std::collections::BTreeMap<String, Vec<EpisodeAudit>>,
+    /// Observation against action timestamps, where both exist.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub alignment: Vec<Alignment>,
 }
 
 /// Audits one episode's timestamps (seconds).
@@ -150,7 +167,22 @@ pub fn audit_timestamps(episodes: &[Vec<f64>], cfg: &AuditConfig) -> AuditReport
         flagged_fraction: flagged as f64 / audits.len().max(1) as f64,
         mean_interval_s: total_time / total_intervals.max(1) as f64,
         episodes: audits,
+        streams: Default::default(),
+        alignment: Vec::new(),
     }
+}
+
+/// Per-episode values of a one-dimensional numeric column.
+fn episode_column(ds: &LeRobotDataset, key: &str) -> Vec<Vec<f64>> {
+    let col = &ds.numeric[key];
+    ds.episodes
+        .iter()
+        .map(|ep| {
+            (ep.dataset_from_index..ep.dataset_to_index)
+                .map(|i| col.row(i)[0] as f64)
+                .collect()
+        })
+        .collect()
 }
 
 /// Each episode's timestamps, in seconds.
@@ -168,6 +200,31 @@ pub fn episode_timestamps(ds: &LeRobotDataset) -> Vec<Vec<f64>> {
 
 pub fn audit_dataset(ds: &LeRobotDataset, cfg: &AuditConfig) -> AuditReport {
     let mut r = audit_timestamps(&episode_timestamps(ds), cfg);
+    let stream_keys: Vec<&String> = ds
+        .numeric
+        .iter()
+        .filter(|(k, c)| k.ends_with("timestamp") && c.dim == 1)
+        .map(|(k, _)| k)
+        .collect();
+    for key in &stream_keys {
+        let s = audit_timestamps(&episode_column(ds, key), cfg);
+        r.streams.insert((*key).clone(), s.episodes);
+    }
+    let obs = stream_keys.iter().find(|k| k.starts_with("observation"));
+    let act = stream_keys.iter().find(|k| k.starts_with("action"));
+    if let (Some(o), Some(a)) = (obs, act) {
+        let (o, a) = (episode_column(ds, o), episode_column(ds, a));
+        for (e, (o, a)) in o.iter().zip(&a).enumerate() {
+            let offsets: Vec<f64> = o.iter().zip(a).map(|(x, y)| (x - y).abs()).collect();
+            let max = offsets.iter().copied().fold(0.0, f64::max);
+            r.alignment.push(Alignment {
+                episode_index: e,
+                mean_offset_s: offsets.iter().sum::<f64>() / offsets.len().max(1) as f64,
+                max_offset_s: max,
+                misaligned: max >= 0.5 / cfg.expected_fps,
+            });
+        }
+    }
     for (a, ep) in r.episodes.iter_mut().zip(&ds.episodes) {
         a.episode_index = ep.episode_index;
     }
@@ -222,6 +279,37 @@ impl AuditReport {
             1e3 / self.expected_fps,
             self.expected_fps
         );
+        for (key, eps) in &self.streams {
+            let flagged: Vec<usize> = eps
+                .iter()
+                .filter(|a| !a.flags.is_empty())
+                .map(|a| a.episode_index)
+                .collect();
+            let _ = writeln!(
+                s,
+                "stream `{key}`: {} of {} episodes flagged {flagged:?}",
+                flagged.len(),
+                eps.len()
+            );
+        }
+        if !self.alignment.is_empty() {
+            let bad: Vec<usize> = self
+                .alignment
+                .iter()
+                .filter(|a| a.misaligned)
+                .map(|a| a.episode_index)
+                .collect();
+            let worst = self
+                .alignment
+                .iter()
+                .map(|a| a.max_offset_s)
+                .fold(0.0, f64::max);
+            let _ = writeln!(
+                s,
+                "observation/action alignment: worst offset {:.2} ms; misaligned episodes {bad:?}",
+                worst * 1e3
+            );
+        }
         s
     }
 }

@@ -10,7 +10,6 @@ use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 use std::time::UNIX_EPOCH;
 
-use indicatif::{ProgressBar, ProgressStyle};
 use memmap2::Mmap;
 use serde::{Deserialize, Serialize};
 
@@ -202,11 +201,7 @@ fn build(ds: &LeRobotDataset, key: &str, size: (usize, usize), path: &Path) -> R
     tmp.as_file()
         .set_len((ds.num_frames() * frame) as u64)
         .map_err(|e| DataError::io(path, e))?;
-    let bar = ProgressBar::new(ds.num_frames() as u64).with_style(
-        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} frames ({per_sec}, ETA {eta})")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    bar.set_message(format!("decoding {key}"));
+    let bar = crate::progress::bar(ds.num_frames() as u64, "frames", format!("decoding {key}"));
     let next = std::sync::atomic::AtomicUsize::new(0);
     // Video decoding runs in ffmpeg (itself threaded); two episodes in flight keep both busy.
     let workers = if ds.info.features[key].dtype == Dtype::Video {

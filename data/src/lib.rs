@@ -24,6 +24,7 @@ pub mod dataset;
 pub mod error;
 pub mod info;
 pub mod plot;
+pub mod progress;
 pub mod repair;
 pub mod sample;
 pub mod stats;

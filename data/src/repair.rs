@@ -253,7 +253,9 @@ pub fn repair(
     let mut writer = DatasetWriter::create(out, wc)?;
     let mut entries = Vec::new();
     let mut next = 0;
+    let bar = crate::progress::bar(audit.episodes.len() as u64, "episodes", "repairing");
     for (e, a) in audit.episodes.iter().enumerate() {
+        bar.inc(1);
         let ep = &ds.episodes[e];
         let outcome = if let Some(hz) = resample_hz {
             let t0 = ds.timestamp[ep.dataset_from_index] as f64;
@@ -309,6 +311,7 @@ pub fn repair(
             outcome,
         });
     }
+    bar.finish_and_clear();
     if next == 0 {
         return Err(DataError::Invalid(format!(
             "every episode of {} was rejected; nothing to write",
