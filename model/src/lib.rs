@@ -1,5 +1,32 @@
-//! act-model: the ACT network (ResNet-18 backbone, DETR-style transformer, CVAE encoder), its loss and
-//! LeRobot-named weight I/O, built on burn 0.22.
+//! act-model: the ACT network (Action Chunking with Transformers) in burn 0.22, matching LeRobot's
+//! `modeling_act.py` layer for layer and name for name.
 //!
-//! Not built yet: this crate is filled in by the model issue (#4). It exists now so the workspace has
-//! the layout of DESIGN.md and burn is compiled once, with the features every crate shares.
+//! - [`config::ActConfig`]: LeRobot's config fields and defaults.
+//! - [`backbone`]: ResNet-18 to layer4 with frozen batch norm.
+//! - [`position`]: the VAE encoder's sinusoid table and the 2-D sine embedding.
+//! - [`transformer`]: DETR-style encoder/decoder layers (position into queries and keys only).
+//! - [`cvae`]: the CVAE encoder (training only).
+//! - [`act::Act`]: the whole network; [`loss::act_loss`]: masked L1 + KL.
+//! - [`weights`]: `model.safetensors` in LeRobot's names, both ways.
+
+pub mod act;
+pub mod backbone;
+pub mod config;
+pub mod cvae;
+pub mod loss;
+pub mod position;
+pub mod transformer;
+pub mod weights;
+
+pub use act::{Act, ActInput, ActOutput};
+pub use config::{ActConfig, ActFeatures, Activation};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("config: {0}")]
+    Config(String),
+    #[error("input: {0}")]
+    Input(String),
+    #[error("weights: {0}")]
+    Weights(String),
+}

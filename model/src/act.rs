@@ -1,0 +1,197 @@
+//! The ACT network: [latent, state, env_state, camera tokens...] through the transformer encoder,
+//! `chunk_size` zero queries with learned positions through the decoder, and the action head.
+
+use burn::module::Module;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{Embedding, EmbeddingConfig, Linear, LinearConfig};
+use burn::tensor::{Bool, Device, Distribution, Tensor};
+
+use crate::ModelError;
+use crate::backbone::{FEATURE_CHANNELS, ResNet18};
+use crate::config::ActConfig;
+use crate::cvae::{Latent, VaeEncoder};
+use crate::position::sine_2d;
+use crate::transformer::{Decoder, Encoder};
+
+/// One batch, normalized as the policy's preprocessing leaves it.
+#[derive(Debug, Clone)]
+pub struct ActInput {
+    /// `observation.state` `[B, S]`.
+    pub state: Option<Tensor<2>>,
+    /// `observation.environment_state` `[B, E]`.
+    pub env_state: Option<Tensor<2>>,
+    /// One `[B, 3, H, W]` per camera, in `features.cameras` order, ImageNet-normalized.
+    pub images: Vec<Tensor<4>>,
+    /// The action chunk `[B, chunk, A]` and its padding `[B, chunk]`: training only.
+    pub action: Option<Tensor<3>>,
+    pub action_is_pad: Option<Tensor<2, Bool>>,
+}
+
+#[derive(Debug, Clone)]
+pub struct ActOutput {
+    /// `[B, chunk_size, action_dim]`.
+    pub actions: Tensor<3>,
+    /// The latent's parameters when the VAE encoder ran.
+    pub latent: Option<Latent>,
+}
+
+#[derive(Module, Debug)]
+pub struct Act {
+    pub vae: Option<VaeEncoder>,
+    pub backbone: Option<ResNet18>,
+    pub encoder: Encoder,
+    pub decoder: Decoder,
+    pub encoder_robot_state_input_proj: Option<Linear>,
+    pub encoder_env_state_input_proj: Option<Linear>,
+    pub encoder_latent_input_proj: Linear,
+    pub encoder_img_feat_input_proj: Option<Conv2d>,
+    pub encoder_1d_feature_pos_embed: Embedding,
+    pub decoder_pos_embed: Embedding,
+    pub action_head: Linear,
+    #[module(skip)]
+    pub config: ActConfig,
+}
+
+impl Act {
+    /// A randomly initialized network (PyTorch's default inits; the backbone is random until
+    /// ImageNet weights are loaded).
+    pub fn new(config: &ActConfig, device: &Device) -> Result<Self, ModelError> {
+        config.validate()?;
+        let c = config;
+        let f = &c.features;
+        let has_cams = !f.cameras.is_empty();
+        Ok(Self {
+            vae: c.use_vae.then(|| VaeEncoder::new(c, device)),
+            backbone: has_cams.then(|| ResNet18::new(device)),
+            encoder: Encoder::new(c, c.n_encoder_layers, device),
+            decoder: Decoder::new(c, device),
+            encoder_robot_state_input_proj: f
+                .state_dim
+                .map(|d| LinearConfig::new(d, c.dim_model).init(device)),
+            encoder_env_state_input_proj: f
+                .env_state_dim
+                .map(|d| LinearConfig::new(d, c.dim_model).init(device)),
+            encoder_latent_input_proj: LinearConfig::new(c.latent_dim, c.dim_model).init(device),
+            encoder_img_feat_input_proj: has_cams
+                .then(|| Conv2dConfig::new([FEATURE_CHANNELS, c.dim_model], [1, 1]).init(device)),
+            encoder_1d_feature_pos_embed: EmbeddingConfig::new(c.n_1d_tokens(), c.dim_model)
+                .init(device),
+            decoder_pos_embed: EmbeddingConfig::new(c.chunk_size, c.dim_model).init(device),
+            action_head: LinearConfig::new(c.dim_model, f.action_dim).init(device),
+            config: c.clone(),
+        })
+    }
+
+    /// The forward pass. With `train` and `use_vae` and actions given, the VAE encoder gives the
+    /// latent, sampled with `noise` (`[B, latent_dim]`, drawn from N(0, 1) when None); otherwise the
+    /// latent is zero, as at inference.
+    pub fn forward(
+        &self,
+        input: &ActInput,
+        train: bool,
+        noise: Option<Tensor<2>>,
+    ) -> Result<ActOutput, ModelError> {
+        let c = &self.config;
+        let batch = input
+            .images
+            .first()
+            .map(|i| i.dims()[0])
+            .or_else(|| input.env_state.as_ref().map(|e| e.dims()[0]))
+            .ok_or_else(|| {
+                ModelError::Input("the batch has neither images nor an environment state".into())
+            })?;
+        let device = self.action_head.weight.device();
+        let mut latent_out = None;
+        let latent_sample = match (&self.vae, &input.action, &input.action_is_pad, train) {
+            (Some(vae), Some(action), pad, true) => {
+                let pad = pad.clone().unwrap_or_else(|| {
+                    Tensor::<2, Bool>::full([batch, c.chunk_size], false, &device)
+                });
+                let l = vae.forward(input.state.as_ref(), action.clone(), pad);
+                let eps = noise.unwrap_or_else(|| {
+                    Tensor::random(
+                        [batch, c.latent_dim],
+                        Distribution::Normal(0.0, 1.0),
+                        &device,
+                    )
+                });
+                let z = l.mu.clone() + (l.log_sigma_x2.clone() / 2.0).exp() * eps;
+                latent_out = Some(l);
+                z
+            }
+            _ => Tensor::zeros([batch, c.latent_dim], &device),
+        };
+
+        let d = c.dim_model;
+        let mut tokens: Vec<Tensor<3>> = vec![
+            self.encoder_latent_input_proj
+                .forward(latent_sample)
+                .unsqueeze_dim(1),
+        ];
+        match (&self.encoder_robot_state_input_proj, &input.state) {
+            (Some(p), Some(s)) => tokens.push(p.forward(s.clone()).unsqueeze_dim(1)),
+            (Some(_), None) => {
+                return Err(ModelError::Input(
+                    "the policy reads observation.state, the batch has none".into(),
+                ));
+            }
+            _ => {}
+        }
+        match (&self.encoder_env_state_input_proj, &input.env_state) {
+            (Some(p), Some(e)) => tokens.push(p.forward(e.clone()).unsqueeze_dim(1)),
+            (Some(_), None) => {
+                return Err(ModelError::Input(
+                    "the policy reads observation.environment_state, the batch has none".into(),
+                ));
+            }
+            _ => {}
+        }
+        let n1 = tokens.len();
+        let mut pos: Vec<Tensor<3>> = vec![
+            self.encoder_1d_feature_pos_embed
+                .weight
+                .val()
+                .unsqueeze_dim::<3>(0)
+                .expand([batch, n1, d]),
+        ];
+        if let (Some(backbone), Some(proj)) = (&self.backbone, &self.encoder_img_feat_input_proj) {
+            if input.images.len() != c.features.cameras.len() {
+                return Err(ModelError::Input(format!(
+                    "{} camera images for {} cameras",
+                    input.images.len(),
+                    c.features.cameras.len()
+                )));
+            }
+            for img in &input.images {
+                let feat = backbone.forward(img.clone());
+                let [_, _, h, w] = feat.dims();
+                let cam_pos = sine_2d(d / 2, h, w, &device)
+                    .reshape([d, h * w])
+                    .swap_dims(0, 1)
+                    .unsqueeze_dim::<3>(0)
+                    .expand([batch, h * w, d]);
+                let feat = proj
+                    .forward(feat)
+                    .reshape([batch, d, h * w])
+                    .swap_dims(1, 2);
+                tokens.push(feat);
+                pos.push(cam_pos);
+            }
+        }
+        let tokens = Tensor::cat(tokens, 1);
+        let pos = Tensor::cat(pos, 1);
+        let memory = self.encoder.forward(tokens, Some(&pos), None);
+        let queries = Tensor::zeros([batch, c.chunk_size, d], &device);
+        let query_pos = self
+            .decoder_pos_embed
+            .weight
+            .val()
+            .unsqueeze_dim::<3>(0)
+            .expand([batch, c.chunk_size, d]);
+        let out = self.decoder.forward(queries, &memory, &query_pos, &pos);
+        Ok(ActOutput {
+            actions: self.action_head.forward(out),
+            latent: latent_out,
+        })
+    }
+}

@@ -1,0 +1,176 @@
+//! `ActConfig`: LeRobot's ACT configuration, field for field (configuration_act.py), plus the
+//! input and output features the network is built for.
+
+use serde::{Deserialize, Serialize};
+
+use crate::ModelError;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    Relu,
+    Gelu,
+    Glu,
+}
+
+/// What the network reads and predicts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActFeatures {
+    /// `observation.state` dimension (joint positions), if the policy reads it.
+    pub state_dim: Option<usize>,
+    /// `observation.environment_state` dimension (object poses), if the policy reads it.
+    pub env_state_dim: Option<usize>,
+    /// Camera keys in token order (`observation.images.<cam>`); all share the backbone.
+    pub cameras: Vec<String>,
+    pub action_dim: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActConfig {
+    #[serde(default = "d::chunk_size")]
+    pub chunk_size: usize,
+    #[serde(default = "d::chunk_size")]
+    pub n_action_steps: usize,
+    #[serde(default = "d::replace_final_stride_with_dilation")]
+    pub replace_final_stride_with_dilation: bool,
+    #[serde(default = "d::pre_norm")]
+    pub pre_norm: bool,
+    #[serde(default = "d::dim_model")]
+    pub dim_model: usize,
+    #[serde(default = "d::n_heads")]
+    pub n_heads: usize,
+    #[serde(default = "d::dim_feedforward")]
+    pub dim_feedforward: usize,
+    #[serde(default = "d::feedforward_activation")]
+    pub feedforward_activation: Activation,
+    #[serde(default = "d::n_encoder_layers")]
+    pub n_encoder_layers: usize,
+    #[serde(default = "d::n_decoder_layers")]
+    pub n_decoder_layers: usize,
+    #[serde(default = "d::use_vae")]
+    pub use_vae: bool,
+    #[serde(default = "d::latent_dim")]
+    pub latent_dim: usize,
+    #[serde(default = "d::n_vae_encoder_layers")]
+    pub n_vae_encoder_layers: usize,
+    #[serde(default)]
+    pub temporal_ensemble_coeff: Option<f64>,
+    #[serde(default = "d::dropout")]
+    pub dropout: f64,
+    #[serde(default = "d::kl_weight")]
+    pub kl_weight: f64,
+    pub features: ActFeatures,
+}
+
+/// LeRobot's defaults.
+mod d {
+    use super::Activation;
+    pub fn chunk_size() -> usize {
+        100
+    }
+    pub fn replace_final_stride_with_dilation() -> bool {
+        false
+    }
+    pub fn pre_norm() -> bool {
+        false
+    }
+    pub fn dim_model() -> usize {
+        512
+    }
+    pub fn n_heads() -> usize {
+        8
+    }
+    pub fn dim_feedforward() -> usize {
+        3200
+    }
+    pub fn feedforward_activation() -> Activation {
+        Activation::Relu
+    }
+    pub fn n_encoder_layers() -> usize {
+        4
+    }
+    pub fn n_decoder_layers() -> usize {
+        1
+    }
+    pub fn use_vae() -> bool {
+        true
+    }
+    pub fn latent_dim() -> usize {
+        32
+    }
+    pub fn n_vae_encoder_layers() -> usize {
+        4
+    }
+    pub fn dropout() -> f64 {
+        0.1
+    }
+    pub fn kl_weight() -> f64 {
+        10.0
+    }
+}
+
+impl ActConfig {
+    /// LeRobot's defaults for the given features (the ALOHA sim policy with one `top` camera:
+    /// `ActFeatures { state_dim: Some(14), env_state_dim: None, cameras: vec!["observation.images.top".into()], action_dim: 14 }`).
+    pub fn new(features: ActFeatures) -> Self {
+        Self {
+            chunk_size: d::chunk_size(),
+            n_action_steps: d::chunk_size(),
+            replace_final_stride_with_dilation: d::replace_final_stride_with_dilation(),
+            pre_norm: d::pre_norm(),
+            dim_model: d::dim_model(),
+            n_heads: d::n_heads(),
+            dim_feedforward: d::dim_feedforward(),
+            feedforward_activation: d::feedforward_activation(),
+            n_encoder_layers: d::n_encoder_layers(),
+            n_decoder_layers: d::n_decoder_layers(),
+            use_vae: d::use_vae(),
+            latent_dim: d::latent_dim(),
+            n_vae_encoder_layers: d::n_vae_encoder_layers(),
+            temporal_ensemble_coeff: None,
+            dropout: d::dropout(),
+            kl_weight: d::kl_weight(),
+            features,
+        }
+    }
+
+    /// The checks LeRobot's config makes, as errors.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let bad = |m: String| Err(ModelError::Config(m));
+        let f = &self.features;
+        if f.cameras.is_empty() && f.env_state_dim.is_none() {
+            return bad("ACT needs at least one camera or an environment state".into());
+        }
+        if self.n_action_steps > self.chunk_size {
+            return bad(format!(
+                "n_action_steps {} exceeds chunk_size {}",
+                self.n_action_steps, self.chunk_size
+            ));
+        }
+        if self.temporal_ensemble_coeff.is_some() && self.n_action_steps > 1 {
+            return bad("temporal ensembling needs n_action_steps = 1".into());
+        }
+        if self.dim_model % self.n_heads != 0 {
+            return bad(format!(
+                "dim_model {} is not divisible by n_heads {}",
+                self.dim_model, self.n_heads
+            ));
+        }
+        if self.feedforward_activation == Activation::Glu {
+            // LeRobot applies F.glu, which halves dim_feedforward before linear2 expects it whole:
+            // its own forward fails. Not offered until LeRobot defines the shapes.
+            return bad("feedforward_activation `glu` halves the feed-forward width and LeRobot's linear2 cannot take it; use relu or gelu".into());
+        }
+        if self.replace_final_stride_with_dilation {
+            return bad("replace_final_stride_with_dilation is not supported yet".into());
+        }
+        Ok(())
+    }
+
+    /// Tokens the transformer encoder sees before the image tokens: latent, state, env state.
+    pub fn n_1d_tokens(&self) -> usize {
+        1 + self.features.state_dim.is_some() as usize
+            + self.features.env_state_dim.is_some() as usize
+    }
+}

@@ -1,0 +1,375 @@
+//! act-model against LeRobot's ACT on the fixtures tests/interop/make_model_fixtures.py recorded:
+//! inference actions within 1e-4; in training mode (dropout 0, LeRobot's VAE noise injected)
+//! mu, log_sigma_x2, l1, kld within 1e-4 and the gradients of named parameters within 1e-3
+//! relative; a model saved by act-rs reloads to the same actions.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use act_model::loss::act_loss;
+use act_model::weights::Named;
+use act_model::{Act, ActConfig, ActInput};
+use burn::tensor::{Bool, Device, Tensor, TensorData};
+use safetensors::SafeTensors;
+
+fn fixture(case: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../tests/fixtures")
+        .join(format!("act_{case}"))
+}
+
+struct Io(BTreeMap<String, (Vec<usize>, Vec<f32>, bool)>);
+
+impl Io {
+    fn read(path: &Path) -> Self {
+        let bytes = std::fs::read(path).unwrap();
+        let st = SafeTensors::deserialize(&bytes).unwrap();
+        let mut m = BTreeMap::new();
+        for (k, v) in st.tensors() {
+            let (data, is_bool) = match v.dtype() {
+                safetensors::Dtype::F32 => (
+                    v.data()
+                        .chunks_exact(4)
+                        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                        .collect(),
+                    false,
+                ),
+                safetensors::Dtype::BOOL => (v.data().iter().map(|&b| b as f32).collect(), true),
+                d => panic!("{k}: {d:?}"),
+            };
+            m.insert(k, (v.shape().to_vec(), data, is_bool));
+        }
+        Self(m)
+    }
+    fn f<const D: usize>(&self, k: &str, device: &Device) -> Tensor<D> {
+        let (s, v, _) = &self.0[k];
+        Tensor::from_data(TensorData::new(v.clone(), s.clone()), device)
+    }
+    fn b(&self, k: &str, device: &Device) -> Tensor<2, Bool> {
+        let (s, v, _) = &self.0[k];
+        Tensor::from_data(
+            TensorData::new(
+                v.iter().map(|&x| x != 0.0).collect::<Vec<bool>>(),
+                s.clone(),
+            ),
+            device,
+        )
+    }
+    fn vals(&self, k: &str) -> &[f32] {
+        &self.0[k].1
+    }
+}
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .unwrap()
+}
+
+fn max_abs(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+fn rel(a: &[f32], b: &[f32]) -> f64 {
+    let num: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| ((x - y) as f64).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum::<f64>().sqrt();
+    num / den.max(1e-12)
+}
+
+/// The closed-form backbone of make_model_fixtures.py's `backbone_value`.
+fn backbone_value(name: &str, shape: &[usize], k: usize) -> Vec<f32> {
+    let n: usize = shape.iter().product();
+    (0..n)
+        .map(|i| {
+            let s = (0.7 * i as f64 + 1.3 * k as f64).sin();
+            let v = if name.ends_with("running_var") {
+                1.0 + 0.25 * (s + 1.0)
+            } else if name.ends_with("running_mean") || name.ends_with("bias") {
+                0.1 * s
+            } else if shape.len() == 1 {
+                1.0 + 0.1 * s
+            } else {
+                (3.0 / shape[1..].iter().product::<usize>() as f64).sqrt() * s
+            };
+            v as f32
+        })
+        .collect()
+}
+
+/// LeRobot's full state dict for `case`: the fixture file, plus the generated backbone.
+fn weights_file(case: &str, model: &Act, dir: &Path) -> PathBuf {
+    let src = fixture(case).join("model.safetensors");
+    if model.backbone.is_none() {
+        return src;
+    }
+    let bytes = std::fs::read(&src).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let mut all: Named = st
+        .tensors()
+        .into_iter()
+        .map(|(k, v)| {
+            (
+                k,
+                (
+                    v.shape().to_vec(),
+                    v.data()
+                        .chunks_exact(4)
+                        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                        .collect(),
+                ),
+            )
+        })
+        .collect();
+    let names: Vec<(String, Vec<usize>)> = model
+        .lerobot_state_dict()
+        .into_iter()
+        .filter(|(k, _)| k.starts_with("model.backbone."))
+        .map(|(k, (s, _))| (k, s))
+        .collect();
+    for (k, (name, shape)) in names.into_iter().enumerate() {
+        let v = backbone_value(&name, &shape, k);
+        all.insert(name, (shape, v));
+    }
+    let blobs: Vec<(String, Vec<usize>, Vec<u8>)> = all
+        .into_iter()
+        .map(|(k, (s, v))| (k, s, v.iter().flat_map(|x| x.to_le_bytes()).collect()))
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = blobs
+        .iter()
+        .map(|(k, s, b)| {
+            (
+                k.clone(),
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
+                    .unwrap(),
+            )
+        })
+        .collect();
+    let path = dir.join("full.safetensors");
+    std::fs::write(
+        &path,
+        safetensors::serialize(views, None::<std::collections::HashMap<String, String>>).unwrap(),
+    )
+    .unwrap();
+    path
+}
+
+fn load(case: &str, device: &Device, tmp: &Path) -> (Act, Io) {
+    let cfg: ActConfig =
+        serde_json::from_str(&std::fs::read_to_string(fixture(case).join("config.json")).unwrap())
+            .unwrap();
+    let mut model = Act::new(&cfg, device).unwrap();
+    let w = weights_file(case, &model, tmp);
+    model.load_lerobot(&w).unwrap();
+    (model, Io::read(&fixture(case).join("io.safetensors")))
+}
+
+fn input(io: &Io, cfg: &ActConfig, device: &Device, with_actions: bool) -> ActInput {
+    ActInput {
+        state: cfg
+            .features
+            .state_dim
+            .map(|_| io.f("batch.observation.state", device)),
+        env_state: cfg
+            .features
+            .env_state_dim
+            .map(|_| io.f("batch.observation.environment_state", device)),
+        images: cfg
+            .features
+            .cameras
+            .iter()
+            .map(|c| io.f(&format!("batch.{c}"), device))
+            .collect(),
+        action: with_actions.then(|| io.f("batch.action", device)),
+        action_is_pad: with_actions.then(|| io.b("batch.action_is_pad", device)),
+    }
+}
+
+fn check_case(case: &str) {
+    let tmp = tempfile::tempdir().unwrap();
+    let device = Device::flex();
+    let (model, io) = load(case, &device, tmp.path());
+    let cfg = model.config.clone();
+
+    // Inference: latent zero, no VAE.
+    let out = model
+        .forward(&input(&io, &cfg, &device, false), false, None)
+        .unwrap();
+    let err = max_abs(&values(out.actions.clone()), io.vals("infer.actions"));
+    eprintln!("{case}: inference max abs err {err:.2e}");
+    assert!(err <= 1e-4, "{case}: inference actions differ by {err}");
+
+    // Round trip: save in LeRobot's names, load into a fresh model, same actions.
+    let saved = tmp.path().join("model.safetensors");
+    model.save_lerobot(&saved).unwrap();
+    let mut again = Act::new(&cfg, &device).unwrap();
+    again.load_lerobot(&saved).unwrap();
+    let out2 = again
+        .forward(&input(&io, &cfg, &device, false), false, None)
+        .unwrap();
+    assert_eq!(
+        values(out2.actions),
+        values(out.actions),
+        "{case}: reloaded model differs"
+    );
+
+    // Training mode on an autodiff device, LeRobot's noise injected.
+    let ad = Device::flex().autodiff();
+    let (model, io) = load(case, &ad, tmp.path());
+    let inp = input(&io, &cfg, &ad, true);
+    let out = model.forward(&inp, true, Some(io.f("noise", &ad))).unwrap();
+    let latent = out.latent.clone().expect("the VAE ran");
+    for (name, got) in [
+        ("train.actions", values(out.actions.clone())),
+        ("train.mu", values(latent.mu.clone())),
+        ("train.log_sigma_x2", values(latent.log_sigma_x2.clone())),
+    ] {
+        let err = max_abs(&got, io.vals(name));
+        eprintln!("{case}: {name} max abs err {err:.2e}");
+        assert!(err <= 1e-4, "{case}: {name} differs by {err}");
+    }
+    let loss = act_loss(
+        io.f("batch.action", &ad),
+        out.actions,
+        io.b("batch.action_is_pad", &ad),
+        Some(&latent),
+        cfg.kl_weight,
+    );
+    for (name, got) in [
+        ("train.l1", values(loss.l1.clone())),
+        ("train.kld", values(loss.kld.clone().unwrap())),
+        ("train.loss", values(loss.loss.clone())),
+    ] {
+        let err = max_abs(&got, io.vals(name));
+        assert!(err <= 1e-4, "{case}: {name} {got:?} vs {:?}", io.vals(name));
+    }
+    let grads = loss.loss.backward();
+    let g1 = |t: Tensor<1>| values(t.grad(&grads).expect("has a gradient"));
+    let lin_t = |l: &burn::nn::Linear| -> Vec<f32> {
+        let [i, o] = l.weight.dims();
+        let g = l.weight.val().grad(&grads).expect("grad").transpose();
+        let v = values(g);
+        assert_eq!(v.len(), i * o);
+        v
+    };
+    let enc0 = &model.encoder.layers[0];
+    let packed: Vec<f32> = [
+        &enc0.self_attn.query,
+        &enc0.self_attn.key,
+        &enc0.self_attn.value,
+    ]
+    .iter()
+    .flat_map(|l| lin_t(l))
+    .collect();
+    let checks: Vec<(&str, Vec<f32>)> = vec![
+        ("model.action_head.weight", lin_t(&model.action_head)),
+        (
+            "model.encoder.layers.0.linear1.weight",
+            lin_t(&enc0.ff.linear1),
+        ),
+        ("model.encoder.layers.0.self_attn.in_proj_weight", packed),
+        (
+            "model.decoder.layers.0.multihead_attn.out_proj.weight",
+            lin_t(&model.decoder.layers[0].multihead_attn.output),
+        ),
+        (
+            "model.vae_encoder_latent_output_proj.weight",
+            lin_t(&model.vae.as_ref().unwrap().latent_output_proj),
+        ),
+        (
+            "model.encoder_latent_input_proj.bias",
+            g1(model.encoder_latent_input_proj.bias.as_ref().unwrap().val()),
+        ),
+    ];
+    for (name, got) in checks {
+        let r = rel(&got, io.vals(&format!("grad.{name}")));
+        eprintln!("{case}: grad {name} rel err {r:.2e}");
+        assert!(
+            r <= 1e-3,
+            "{case}: gradient of {name} off by {r} (relative)"
+        );
+    }
+}
+
+#[test]
+fn state_only_model_matches_lerobot() {
+    check_case("state");
+}
+
+#[test]
+fn vision_model_matches_lerobot() {
+    check_case("vision");
+}
+
+#[test]
+fn default_aloha_config_has_lerobots_parameter_count() {
+    let f = act_model::ActFeatures {
+        state_dim: Some(14),
+        env_state_dim: None,
+        cameras: vec!["observation.images.top".into()],
+        action_dim: 14,
+    };
+    let model = Act::new(&ActConfig::new(f), &Device::flex()).unwrap();
+    let sd = model.lerobot_state_dict();
+    // reference/lerobot_act_state_dict.txt: `P name (shape)` for parameters, `B` for buffers.
+    let reference = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/lerobot_act_state_dict.txt"),
+    )
+    .unwrap();
+    let mut expected = BTreeMap::new();
+    for line in reference
+        .lines()
+        .filter(|l| l.starts_with("P ") || l.starts_with("B "))
+    {
+        let mut parts = line.splitn(3, ' ');
+        let (tag, name, shape) = (
+            parts.next().unwrap(),
+            parts.next().unwrap(),
+            parts.next().unwrap(),
+        );
+        let shape: Vec<usize> = shape
+            .trim_matches(|c| c == '(' || c == ')')
+            .split(',')
+            .filter(|s| !s.trim().is_empty())
+            .map(|s| s.trim().parse().unwrap())
+            .collect();
+        expected.insert(name.to_string(), (tag == "P", shape));
+    }
+    assert_eq!(
+        sd.keys().collect::<Vec<_>>(),
+        expected.keys().collect::<Vec<_>>(),
+        "state dict names"
+    );
+    assert_eq!(sd.len(), 234);
+    let mut params = 0;
+    for (name, (shape, _)) in &sd {
+        let (is_param, want) = &expected[name];
+        assert_eq!(shape, want, "{name}");
+        if *is_param {
+            params += shape.iter().product::<usize>();
+        }
+    }
+    assert_eq!(params, 51_613_582, "LeRobot's parameter count");
+    // And it produces [B, 100, 14] from one 480x640 camera.
+    let device = Device::flex();
+    let input = ActInput {
+        state: Some(Tensor::zeros([1, 14], &device)),
+        env_state: None,
+        images: vec![Tensor::zeros([1, 3, 480, 640], &device)],
+        action: None,
+        action_is_pad: None,
+    };
+    assert_eq!(
+        model.forward(&input, false, None).unwrap().actions.dims(),
+        [1, 100, 14]
+    );
+}

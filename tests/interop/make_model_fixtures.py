@@ -1,0 +1,146 @@
+#!/usr/bin/env python3
+"""Records LeRobot's ACT on two small configs, for act-model's parity tests (no torch in CI).
+
+    /tmp/lerobot-venv/bin/python tests/interop/make_model_fixtures.py
+
+For each case (`state`: environment state + joint state, no camera; `vision`: one 64x64 camera +
+joint state), tests/fixtures/act_<case>/ gets
+- config.json: the ActConfig fields (LeRobot's names) and the features;
+- model.safetensors: LeRobot's state dict (`model.*`). For `vision` the ResNet-18 backbone is left
+  out to keep the fixture small: its tensors follow the closed-form `backbone_value` below, which
+  the Rust test regenerates;
+- io.safetensors: the batch, the VAE noise LeRobot drew (injected here through randn_like), and
+  LeRobot's outputs: `infer.actions` (eval mode), `train.actions`, `train.mu`,
+  `train.log_sigma_x2`, `train.l1`, `train.kld`, `train.loss` (train mode, dropout 0), and
+  `grad.<param>` for a few named parameters.
+"""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import save_file
+
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.policies.act.configuration_act import ACTConfig
+from lerobot.policies.act.modeling_act import ACTPolicy
+
+OUT = Path(__file__).resolve().parent.parent / "fixtures"
+GRADS = [
+    "model.action_head.weight",
+    "model.encoder.layers.0.linear1.weight",
+    "model.encoder.layers.0.self_attn.in_proj_weight",
+    "model.decoder.layers.0.multihead_attn.out_proj.weight",
+    "model.vae_encoder_latent_output_proj.weight",
+    "model.encoder_latent_input_proj.bias",
+]
+
+
+def backbone_value(name: str, shape: tuple, k: int) -> np.ndarray:
+    """Deterministic backbone tensors: k is the tensor's position among the sorted backbone names."""
+    n = int(np.prod(shape))
+    s = np.sin(0.7 * np.arange(n, dtype=np.float64) + 1.3 * k)
+    if name.endswith("running_var"):
+        v = 1.0 + 0.25 * (s + 1.0)
+    elif name.endswith("running_mean") or name.endswith("bias"):
+        v = 0.1 * s
+    elif len(shape) == 1:  # batch-norm weight
+        v = 1.0 + 0.1 * s
+    else:  # convolution: uniform-like with Kaiming scale
+        v = math.sqrt(3.0 / np.prod(shape[1:])) * s
+    return v.reshape(shape).astype(np.float32)
+
+
+def make(case: str) -> None:
+    torch.manual_seed(0)
+    inputs = {"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(4,))}
+    if case == "state":
+        inputs["observation.environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(3,))
+    else:
+        inputs["observation.images.top"] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, 64, 64))
+    outputs = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(4,))}
+    cfg = ACTConfig(
+        input_features=inputs, output_features=outputs, chunk_size=6, n_action_steps=6, dim_model=16,
+        n_heads=2, dim_feedforward=32, n_encoder_layers=2, n_decoder_layers=1, n_vae_encoder_layers=2,
+        latent_dim=4, dropout=0.0, kl_weight=10.0, pretrained_backbone_weights=None, device="cpu",
+    )
+    policy = ACTPolicy(cfg)
+    sd = policy.state_dict()
+    if case == "vision":
+        names = sorted(k for k in sd if k.startswith("model.backbone."))
+        with torch.no_grad():
+            for k, name in enumerate(names):
+                sd[name].copy_(torch.from_numpy(backbone_value(name, tuple(sd[name].shape), k)))
+    b = 3
+    g = torch.Generator().manual_seed(1)
+    batch = {
+        "observation.state": torch.randn(b, 4, generator=g),
+        "action": torch.randn(b, cfg.chunk_size, 4, generator=g),
+        "action_is_pad": torch.tensor([[False] * 6, [False] * 4 + [True] * 2, [False] + [True] * 5]),
+    }
+    if case == "state":
+        batch["observation.environment_state"] = torch.randn(b, 3, generator=g)
+    else:
+        batch["observation.images.top"] = torch.randn(b, 3, 64, 64, generator=g)
+    io = {f"batch.{k}": v.clone() for k, v in batch.items()}
+
+    policy.eval()
+    with torch.no_grad():
+        mb = dict(batch)
+        if case == "vision":
+            mb["observation.images"] = [batch["observation.images.top"]]
+        io["infer.actions"] = policy.model(mb)[0]
+
+    policy.train()
+    noise = torch.randn(b, cfg.latent_dim, generator=g)
+    io["noise"] = noise.clone()
+    real = torch.randn_like
+    torch.randn_like = lambda x, *a, **kw: noise.clone()
+    try:
+        mb = dict(batch)
+        if case == "vision":
+            mb["observation.images"] = [batch["observation.images.top"]]
+        actions, (mu, log_sigma_x2) = policy.model(mb)
+        loss, info = policy.forward(batch)
+    finally:
+        torch.randn_like = real
+    loss.backward()
+    io["train.actions"] = actions.detach()
+    io["train.mu"] = mu.detach()
+    io["train.log_sigma_x2"] = log_sigma_x2.detach()
+    io["train.l1"] = torch.tensor([info["l1_loss"]])
+    io["train.kld"] = torch.tensor([info["kld_loss"]])
+    io["train.loss"] = loss.detach().reshape(1)
+    params = dict(policy.named_parameters())
+    for name in GRADS:
+        io[f"grad.{name}"] = params[name].grad.detach().clone()
+
+    d = OUT / f"act_{case}"
+    d.mkdir(parents=True, exist_ok=True)
+    weights = {k: v.detach().contiguous() for k, v in policy.state_dict().items()
+               if not (case == "vision" and k.startswith("model.backbone."))}
+    save_file(weights, str(d / "model.safetensors"))
+    save_file({k: v.contiguous() for k, v in io.items()}, str(d / "io.safetensors"))
+    config = {
+        "chunk_size": cfg.chunk_size, "n_action_steps": cfg.n_action_steps, "dim_model": cfg.dim_model,
+        "n_heads": cfg.n_heads, "dim_feedforward": cfg.dim_feedforward,
+        "feedforward_activation": cfg.feedforward_activation, "n_encoder_layers": cfg.n_encoder_layers,
+        "n_decoder_layers": cfg.n_decoder_layers, "use_vae": cfg.use_vae, "latent_dim": cfg.latent_dim,
+        "n_vae_encoder_layers": cfg.n_vae_encoder_layers, "dropout": cfg.dropout, "kl_weight": cfg.kl_weight,
+        "pre_norm": cfg.pre_norm,
+        "features": {
+            "state_dim": 4,
+            "env_state_dim": 3 if case == "state" else None,
+            "cameras": ["observation.images.top"] if case == "vision" else [],
+            "action_dim": 4,
+        },
+    }
+    (d / "config.json").write_text(json.dumps(config, indent=2))
+    print(f"wrote {d}: {sum(v.numel() for v in weights.values())} weights saved, loss {loss.item():.6f}")
+
+
+if __name__ == "__main__":
+    make("state")
+    make("vision")
