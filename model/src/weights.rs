@@ -59,6 +59,52 @@ impl TensorMap {
         })
     }
 
+    /// Reads a PyTorch `.pth`/`.ckpt` (zip or legacy pickle) through burn-store's reader,
+    /// renaming each key with `rename` (None drops it). f32 and f64 tensors are accepted.
+    pub fn read_pytorch(
+        path: &Path,
+        device: &Device,
+        rename: impl Fn(&str) -> Option<String>,
+    ) -> Result<Self, ModelError> {
+        use burn::store::pytorch_reader::{DType, PytorchReader};
+        let reader = PytorchReader::new(path).map_err(|e| {
+            ModelError::Weights(format!(
+                "{}: not a readable PyTorch checkpoint: {e}",
+                path.display()
+            ))
+        })?;
+        let mut tensors = BTreeMap::new();
+        for (name, t) in reader.tensors() {
+            let Some(new) = rename(name) else { continue };
+            let bytes = t
+                .read()
+                .map_err(|e| ModelError::Weights(format!("{}: {e}", path.display())))?;
+            let data: Vec<f32> = match t.dtype() {
+                DType::F32 => bytes
+                    .chunks_exact(4)
+                    .map(|c| f32::from_ne_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect(),
+                DType::F64 => bytes
+                    .chunks_exact(8)
+                    .map(|c| f64::from_ne_bytes(c.try_into().unwrap_or([0; 8])) as f32)
+                    .collect(),
+                other => {
+                    return Err(ModelError::Weights(format!(
+                        "{}: `{name}` is {other:?}, expected f32 or f64",
+                        path.display()
+                    )));
+                }
+            };
+            tensors.insert(new, (t.shape().to_vec(), data));
+        }
+        Ok(Self {
+            file: path.to_path_buf(),
+            tensors,
+            taken: BTreeSet::new(),
+            device: device.clone(),
+        })
+    }
+
     fn take<const D: usize>(
         &mut self,
         name: &str,
@@ -528,5 +574,101 @@ impl Act {
             .map_err(|e| ModelError::Weights(format!("{}: {e}", tmp.display())))?;
         std::fs::rename(&tmp, path)
             .map_err(|e| ModelError::Weights(format!("{}: {e}", path.display())))
+    }
+}
+
+/// torchvision's ResNet-18 key (`layer1.0.conv1.weight`, ...) as LeRobot's backbone key; the
+/// classifier and the batch counters are dropped.
+pub fn torchvision_key(k: &str) -> Option<String> {
+    if k.starts_with("fc.") || k.ends_with("num_batches_tracked") {
+        return None;
+    }
+    Some(format!("model.backbone.{k}"))
+}
+
+/// An original ACT repo (tonyzhaozh/act) key as LeRobot's key, or None for what LeRobot has no
+/// place for: `is_pad_head`, and decoder layers 1-6 (built but never used by the original:
+/// tonyzhaozh/act#25).
+pub fn original_act_key(k: &str) -> Option<String> {
+    let k = k.strip_prefix("model.").unwrap_or(k);
+    if k.starts_with("is_pad_head.") || k.ends_with("num_batches_tracked") {
+        return None;
+    }
+    if let Some(rest) = k.strip_prefix("transformer.decoder.layers.") {
+        let (layer, tail) = rest.split_once('.')?;
+        return (layer == "0").then(|| format!("model.decoder.layers.0.{tail}"));
+    }
+    const MAP: [(&str, &str); 14] = [
+        ("transformer.encoder.", "encoder."),
+        ("transformer.decoder.", "decoder."),
+        ("encoder.", "vae_encoder."),
+        ("backbones.0.0.body.", "backbone."),
+        ("input_proj_robot_state.", "encoder_robot_state_input_proj."),
+        ("input_proj.", "encoder_img_feat_input_proj."),
+        ("query_embed.", "decoder_pos_embed."),
+        ("cls_embed.", "vae_encoder_cls_embed."),
+        ("encoder_action_proj.", "vae_encoder_action_input_proj."),
+        ("encoder_joint_proj.", "vae_encoder_robot_state_input_proj."),
+        ("latent_proj.", "vae_encoder_latent_output_proj."),
+        ("latent_out_proj.", "encoder_latent_input_proj."),
+        ("additional_pos_embed.", "encoder_1d_feature_pos_embed."),
+        ("pos_table", "vae_encoder_pos_enc"),
+    ];
+    for (from, to) in MAP {
+        if let Some(rest) = k.strip_prefix(from) {
+            return Some(format!("model.{to}{rest}"));
+        }
+    }
+    Some(format!("model.{k}"))
+}
+
+impl Act {
+    /// Initializes the backbone from torchvision's ResNet-18 weight file (e.g.
+    /// `resnet18-f37072fd.pth`, ImageNet), as LeRobot does with `pretrained_backbone_weights`.
+    pub fn load_torchvision_backbone(&mut self, path: &Path) -> Result<(), ModelError> {
+        let Some(backbone) = &mut self.backbone else {
+            return Err(ModelError::Config(
+                "this policy has no camera, so no backbone to initialize".into(),
+            ));
+        };
+        let device = self.action_head.weight.device();
+        let mut w = TensorMap::read_pytorch(path, &device, torchvision_key)?;
+        backbone.load(&mut w, "model.backbone")?;
+        let extra = w.unexpected(&[]);
+        if !extra.is_empty() {
+            return Err(ModelError::Weights(format!(
+                "{}: unexpected tensors {extra:?}",
+                path.display()
+            )));
+        }
+        Ok(())
+    }
+
+    /// Loads a checkpoint of the original ACT repo (`policy_best.ckpt`). Returns the keys it
+    /// dropped (decoder layers 1-6 and `is_pad_head`), which the caller should report.
+    pub fn load_original_act(&mut self, path: &Path) -> Result<Vec<String>, ModelError> {
+        use burn::store::pytorch_reader::PytorchReader;
+        let device = self.action_head.weight.device();
+        let all: Vec<String> = PytorchReader::new(path).map(|r| r.keys()).map_err(|e| {
+            ModelError::Weights(format!(
+                "{}: not a readable PyTorch checkpoint: {e}",
+                path.display()
+            ))
+        })?;
+        let dropped: Vec<String> = all
+            .iter()
+            .filter(|k| original_act_key(k).is_none())
+            .cloned()
+            .collect();
+        let mut w = TensorMap::read_pytorch(path, &device, original_act_key)?;
+        self.load(&mut w, "model")?;
+        let extra = w.unexpected(&LEGACY_NORMALIZATION);
+        if !extra.is_empty() {
+            return Err(ModelError::Weights(format!(
+                "{}: unexpected tensors {extra:?}",
+                path.display()
+            )));
+        }
+        Ok(dropped)
     }
 }

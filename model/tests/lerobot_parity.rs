@@ -373,3 +373,139 @@ fn default_aloha_config_has_lerobots_parameter_count() {
         [1, 100, 14]
     );
 }
+
+#[test]
+fn original_act_checkpoint_loads_with_the_unused_decoder_layers_dropped() {
+    let device = Device::flex();
+    let cfg: ActConfig = serde_json::from_str(
+        &std::fs::read_to_string(fixture("state").join("config.json")).unwrap(),
+    )
+    .unwrap();
+    let mut model = Act::new(&cfg, &device).unwrap();
+    let dropped = model
+        .load_original_act(&fixture("state").join("original_act.ckpt"))
+        .unwrap();
+    assert!(
+        dropped.iter().any(|k| k == "model.is_pad_head.weight"),
+        "{dropped:?}"
+    );
+    let layers: std::collections::BTreeSet<&str> = dropped
+        .iter()
+        .filter_map(|k| k.strip_prefix("model.transformer.decoder.layers."))
+        .filter_map(|k| k.split('.').next())
+        .collect();
+    assert_eq!(
+        layers.into_iter().collect::<Vec<_>>(),
+        vec!["1", "2", "3", "4", "5", "6"]
+    );
+    let io = Io::read(&fixture("state").join("io.safetensors"));
+    let out = model
+        .forward(&input(&io, &cfg, &device, false), false, None)
+        .unwrap();
+    let err = max_abs(&values(out.actions), io.vals("infer.actions"));
+    assert!(
+        err <= 1e-4,
+        "original-layout weights give other actions ({err})"
+    );
+}
+
+#[test]
+fn weight_errors_name_the_tensor() {
+    let tmp = tempfile::tempdir().unwrap();
+    let device = Device::flex();
+    let cfg: ActConfig = serde_json::from_str(
+        &std::fs::read_to_string(fixture("state").join("config.json")).unwrap(),
+    )
+    .unwrap();
+    let model = Act::new(&cfg, &device).unwrap();
+    let write = |named: &Named, name: &str| -> PathBuf {
+        let blobs: Vec<(String, Vec<usize>, Vec<u8>)> = named
+            .iter()
+            .map(|(k, (s, v))| {
+                (
+                    k.clone(),
+                    s.clone(),
+                    v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                )
+            })
+            .collect();
+        let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = blobs
+            .iter()
+            .map(|(k, s, b)| {
+                (
+                    k.clone(),
+                    safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
+                        .unwrap(),
+                )
+            })
+            .collect();
+        let p = tmp.path().join(name);
+        std::fs::write(
+            &p,
+            safetensors::serialize(views, None::<std::collections::HashMap<String, String>>)
+                .unwrap(),
+        )
+        .unwrap();
+        p
+    };
+    let good = model.lerobot_state_dict();
+    let mut missing = good.clone();
+    missing.remove("model.action_head.bias");
+    let mut shaped = good.clone();
+    shaped.insert(
+        "model.decoder_pos_embed.weight".into(),
+        (vec![7, 16], vec![0.0; 7 * 16]),
+    );
+    let mut extra = good.clone();
+    extra.insert("model.surprise.weight".into(), (vec![2], vec![0.0; 2]));
+    for (named, file, needle) in [
+        (
+            missing,
+            "missing.safetensors",
+            "missing tensor `model.action_head.bias`",
+        ),
+        (
+            shaped,
+            "shaped.safetensors",
+            "`model.decoder_pos_embed.weight` has shape [7, 16], expected [6, 16]",
+        ),
+        (
+            extra,
+            "extra.safetensors",
+            "unexpected tensors [\"model.surprise.weight\"]",
+        ),
+    ] {
+        let mut m = Act::new(&cfg, &device).unwrap();
+        let e = m
+            .load_lerobot(&write(&named, file))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(needle) && e.contains(file), "{e}");
+    }
+}
+
+#[test]
+fn frozen_batch_norm_gets_no_gradient_and_the_convolutions_do() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ad = Device::flex().autodiff();
+    let (model, io) = load("vision", &ad, tmp.path());
+    let cfg = model.config.clone();
+    let out = model
+        .forward(&input(&io, &cfg, &ad, true), true, Some(io.f("noise", &ad)))
+        .unwrap();
+    let grads = out.actions.sum().backward();
+    let bb = model.backbone.as_ref().unwrap();
+    assert!(
+        bb.conv1.weight.val().grad(&grads).is_some(),
+        "convolutions train"
+    );
+    assert!(bb.layer4[0].conv2.weight.val().grad(&grads).is_some());
+    for t in [
+        bb.bn1.weight.val(),
+        bb.bn1.bias.val(),
+        bb.bn1.running_mean.val(),
+        bb.layer4[1].bn2.weight.val(),
+    ] {
+        assert!(t.grad(&grads).is_none(), "frozen batch norm must not train");
+    }
+}

@@ -138,7 +138,47 @@ def make(case: str) -> None:
         },
     }
     (d / "config.json").write_text(json.dumps(config, indent=2))
+    if case == "state":
+        save_original_act(policy.state_dict(), d / "original_act.ckpt")
     print(f"wrote {d}: {sum(v.numel() for v in weights.values())} weights saved, loss {loss.item():.6f}")
+
+
+# LeRobot key prefix -> the original ACT repo's (REFERENCE.md's mapping, reversed).
+TO_ORIGINAL = [
+    ("model.vae_encoder_pos_enc", "model.pos_table"),
+    ("model.vae_encoder_cls_embed.", "model.cls_embed."),
+    ("model.vae_encoder_action_input_proj.", "model.encoder_action_proj."),
+    ("model.vae_encoder_robot_state_input_proj.", "model.encoder_joint_proj."),
+    ("model.vae_encoder_latent_output_proj.", "model.latent_proj."),
+    ("model.vae_encoder.", "model.encoder."),
+    ("model.encoder_latent_input_proj.", "model.latent_out_proj."),
+    ("model.encoder_robot_state_input_proj.", "model.input_proj_robot_state."),
+    ("model.encoder_img_feat_input_proj.", "model.input_proj."),
+    ("model.encoder_1d_feature_pos_embed.", "model.additional_pos_embed."),
+    ("model.decoder_pos_embed.", "model.query_embed."),
+    ("model.backbone.", "model.backbones.0.0.body."),
+    ("model.encoder.", "model.transformer.encoder."),
+    ("model.decoder.", "model.transformer.decoder."),
+]
+
+
+def save_original_act(sd: dict, path: Path) -> None:
+    """The same weights in the original repo's layout: renamed, with the six decoder layers it
+    builds but never uses (tonyzhaozh/act#25) and its is_pad_head."""
+    out = {}
+    for k, v in sd.items():
+        for a, b in TO_ORIGINAL:
+            if k.startswith(a):
+                k = b + k[len(a):]
+                break
+        out[k] = v.detach().clone()
+    for k in [k for k in out if k.startswith("model.transformer.decoder.layers.0.")]:
+        for i in range(1, 7):
+            out[k.replace("layers.0.", f"layers.{i}.")] = out[k] * 0.5 + 0.1
+    dim = sd["model.action_head.weight"].shape[1]
+    out["model.is_pad_head.weight"] = torch.zeros(1, dim)
+    out["model.is_pad_head.bias"] = torch.zeros(1)
+    torch.save(out, path)
 
 
 if __name__ == "__main__":
