@@ -163,7 +163,8 @@ impl ActConfig {
             return bad("feedforward_activation `glu` halves the feed-forward width and LeRobot's linear2 cannot take it; use relu or gelu".into());
         }
         if self.replace_final_stride_with_dilation {
-            return bad("replace_final_stride_with_dilation is not supported yet".into());
+            // torchvision's BasicBlock raises on dilation > 1, so LeRobot fails the same way.
+            return bad("replace_final_stride_with_dilation needs a dilated layer4, which ResNet-18's BasicBlock does not support (torchvision raises too)".into());
         }
         Ok(())
     }

@@ -623,6 +623,24 @@ pub fn original_act_key(k: &str) -> Option<String> {
 }
 
 impl Act {
+    /// A new network whose backbone starts from torchvision's ResNet-18 file when one is given
+    /// (LeRobot's default is ImageNet weights); without it the backbone is random, and this says so.
+    pub fn with_pretrained_backbone(
+        config: &crate::ActConfig,
+        device: &Device,
+        resnet18: Option<&Path>,
+    ) -> Result<Self, ModelError> {
+        let mut model = Act::new(config, device)?;
+        match (resnet18, model.backbone.is_some()) {
+            (Some(p), true) => model.load_torchvision_backbone(p)?,
+            (None, true) => tracing::warn!(
+                "no ResNet-18 weight file given (resnet18-f37072fd.pth): the backbone starts from random init, not ImageNet"
+            ),
+            _ => {}
+        }
+        Ok(model)
+    }
+
     /// Initializes the backbone from torchvision's ResNet-18 weight file (e.g.
     /// `resnet18-f37072fd.pth`, ImageNet), as LeRobot does with `pretrained_backbone_weights`.
     pub fn load_torchvision_backbone(&mut self, path: &Path) -> Result<(), ModelError> {

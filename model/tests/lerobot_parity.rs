@@ -454,7 +454,7 @@ fn weight_errors_name_the_tensor() {
     let mut shaped = good.clone();
     shaped.insert(
         "model.decoder_pos_embed.weight".into(),
-        (vec![7, 16], vec![0.0; 7 * 16]),
+        (vec![7, 64], vec![0.0; 7 * 64]),
     );
     let mut extra = good.clone();
     extra.insert("model.surprise.weight".into(), (vec![2], vec![0.0; 2]));
@@ -467,7 +467,7 @@ fn weight_errors_name_the_tensor() {
         (
             shaped,
             "shaped.safetensors",
-            "`model.decoder_pos_embed.weight` has shape [7, 16], expected [6, 16]",
+            "`model.decoder_pos_embed.weight` has shape [7, 64], expected [10, 64]",
         ),
         (
             extra,

@@ -3,8 +3,9 @@
 
     /tmp/lerobot-venv/bin/python tests/interop/make_model_fixtures.py
 
-For each case (`state`: environment state + joint state, no camera; `vision`: one 64x64 camera +
-joint state), tests/fixtures/act_<case>/ gets
+Both cases use dim 64, 2 heads, feed-forward 128, 2 encoder layers, 1 decoder layer, 2 VAE layers,
+latent 8, chunk 10, state 14, environment state 7, action 14; `vision` adds two cameras (top,
+wrist) at 64x80, `state` has none. tests/fixtures/act_<case>/ gets
 - config.json: the ActConfig fields (LeRobot's names) and the features;
 - model.safetensors: LeRobot's state dict (`model.*`). For `vision` the ResNet-18 backbone is left
   out to keep the fixture small: its tensors follow the closed-form `backbone_value` below, which
@@ -55,16 +56,18 @@ def backbone_value(name: str, shape: tuple, k: int) -> np.ndarray:
 
 def make(case: str) -> None:
     torch.manual_seed(0)
-    inputs = {"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(4,))}
-    if case == "state":
-        inputs["observation.environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(3,))
-    else:
-        inputs["observation.images.top"] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, 64, 64))
-    outputs = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(4,))}
+    cams = [] if case == "state" else ["observation.images.top", "observation.images.wrist"]
+    inputs = {
+        "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(14,)),
+        "observation.environment_state": PolicyFeature(type=FeatureType.ENV, shape=(7,)),
+    }
+    for cam in cams:
+        inputs[cam] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, 64, 80))
+    outputs = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(14,))}
     cfg = ACTConfig(
-        input_features=inputs, output_features=outputs, chunk_size=6, n_action_steps=6, dim_model=16,
-        n_heads=2, dim_feedforward=32, n_encoder_layers=2, n_decoder_layers=1, n_vae_encoder_layers=2,
-        latent_dim=4, dropout=0.0, kl_weight=10.0, pretrained_backbone_weights=None, device="cpu",
+        input_features=inputs, output_features=outputs, chunk_size=10, n_action_steps=10, dim_model=64,
+        n_heads=2, dim_feedforward=128, n_encoder_layers=2, n_decoder_layers=1, n_vae_encoder_layers=2,
+        latent_dim=8, dropout=0.0, kl_weight=10.0, pretrained_backbone_weights=None, device="cpu",
     )
     policy = ACTPolicy(cfg)
     sd = policy.state_dict()
@@ -76,21 +79,20 @@ def make(case: str) -> None:
     b = 3
     g = torch.Generator().manual_seed(1)
     batch = {
-        "observation.state": torch.randn(b, 4, generator=g),
-        "action": torch.randn(b, cfg.chunk_size, 4, generator=g),
-        "action_is_pad": torch.tensor([[False] * 6, [False] * 4 + [True] * 2, [False] + [True] * 5]),
+        "observation.state": torch.randn(b, 14, generator=g),
+        "observation.environment_state": torch.randn(b, 7, generator=g),
+        "action": torch.randn(b, cfg.chunk_size, 14, generator=g),
+        "action_is_pad": torch.tensor([[False] * 10, [False] * 7 + [True] * 3, [False] + [True] * 9]),
     }
-    if case == "state":
-        batch["observation.environment_state"] = torch.randn(b, 3, generator=g)
-    else:
-        batch["observation.images.top"] = torch.randn(b, 3, 64, 64, generator=g)
+    for cam in cams:
+        batch[cam] = torch.randn(b, 3, 64, 80, generator=g)
     io = {f"batch.{k}": v.clone() for k, v in batch.items()}
 
     policy.eval()
     with torch.no_grad():
         mb = dict(batch)
-        if case == "vision":
-            mb["observation.images"] = [batch["observation.images.top"]]
+        if cams:
+            mb["observation.images"] = [batch[c] for c in cams]
         io["infer.actions"] = policy.model(mb)[0]
 
     policy.train()
@@ -100,8 +102,8 @@ def make(case: str) -> None:
     torch.randn_like = lambda x, *a, **kw: noise.clone()
     try:
         mb = dict(batch)
-        if case == "vision":
-            mb["observation.images"] = [batch["observation.images.top"]]
+        if cams:
+            mb["observation.images"] = [batch[c] for c in cams]
         actions, (mu, log_sigma_x2) = policy.model(mb)
         loss, info = policy.forward(batch)
     finally:
@@ -130,12 +132,7 @@ def make(case: str) -> None:
         "n_decoder_layers": cfg.n_decoder_layers, "use_vae": cfg.use_vae, "latent_dim": cfg.latent_dim,
         "n_vae_encoder_layers": cfg.n_vae_encoder_layers, "dropout": cfg.dropout, "kl_weight": cfg.kl_weight,
         "pre_norm": cfg.pre_norm,
-        "features": {
-            "state_dim": 4,
-            "env_state_dim": 3 if case == "state" else None,
-            "cameras": ["observation.images.top"] if case == "vision" else [],
-            "action_dim": 4,
-        },
+        "features": {"state_dim": 14, "env_state_dim": 7, "cameras": cams, "action_dim": 14},
     }
     (d / "config.json").write_text(json.dumps(config, indent=2))
     if case == "state":
