@@ -1,0 +1,231 @@
+//! Reading a LeRobot ACT checkpoint directory (`save_pretrained` layout): config.json in LeRobot's
+//! field names, model.safetensors, and the normalizer/unnormalizer processor files with their
+//! statistics.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use act_model::{ActConfig, ActFeatures, Activation};
+use serde_json::Value;
+
+use crate::normalize::{Affine, Mode, normalizer, read_stats, unnormalizer};
+use crate::{InferError, ckpt_err};
+
+pub const STATE: &str = "observation.state";
+pub const ENV_STATE: &str = "observation.environment_state";
+pub const ACTION: &str = "action";
+
+fn read_json(path: &Path) -> Result<Value, InferError> {
+    let text = std::fs::read_to_string(path).map_err(|e| ckpt_err(path, e.to_string()))?;
+    serde_json::from_str(&text).map_err(|e| ckpt_err(path, format!("invalid JSON: {e}")))
+}
+
+/// Camera input shapes (C, H, W) by key, in config order.
+pub type CameraShapes = Vec<(String, [usize; 3])>;
+
+/// LeRobot's config.json as an [`ActConfig`], plus the camera shapes the policy expects.
+pub fn read_config(path: &Path) -> Result<(ActConfig, CameraShapes), InferError> {
+    let v = read_json(path)?;
+    if v.get("type").and_then(Value::as_str) != Some("act") {
+        return Err(ckpt_err(
+            path,
+            format!("`type` is {:?}, expected \"act\"", v.get("type")),
+        ));
+    }
+    let shape = |f: &Value| -> Vec<usize> {
+        f.get("shape")
+            .and_then(Value::as_array)
+            .map(|a| {
+                a.iter()
+                    .filter_map(Value::as_u64)
+                    .map(|x| x as usize)
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let inputs = v
+        .get("input_features")
+        .and_then(Value::as_object)
+        .ok_or_else(|| ckpt_err(path, "missing `input_features`"))?;
+    let mut state_dim = None;
+    let mut env_state_dim = None;
+    let mut cameras = Vec::new();
+    for (k, f) in inputs {
+        let s = shape(f);
+        match f.get("type").and_then(Value::as_str) {
+            Some("STATE") => state_dim = s.first().copied(),
+            Some("ENV") => env_state_dim = s.first().copied(),
+            Some("VISUAL") => {
+                let chw: [usize; 3] = s
+                    .clone()
+                    .try_into()
+                    .map_err(|_| ckpt_err(path, format!("`{k}` shape {s:?} is not [C, H, W]")))?;
+                cameras.push((k.clone(), chw));
+            }
+            other => {
+                return Err(ckpt_err(
+                    path,
+                    format!("input feature `{k}` has type {other:?}"),
+                ));
+            }
+        }
+    }
+    let action_dim = v
+        .pointer("/output_features/action/shape/0")
+        .and_then(Value::as_u64)
+        .ok_or_else(|| ckpt_err(path, "missing `output_features.action.shape`"))?
+        as usize;
+    let features = ActFeatures {
+        state_dim,
+        env_state_dim,
+        cameras: cameras.iter().map(|(k, _)| k.clone()).collect(),
+        action_dim,
+    };
+    let mut c = ActConfig::new(features);
+    let u = |k: &str, d: usize| v.get(k).and_then(Value::as_u64).map_or(d, |x| x as usize);
+    let b = |k: &str, d: bool| v.get(k).and_then(Value::as_bool).unwrap_or(d);
+    let f = |k: &str, d: f64| v.get(k).and_then(Value::as_f64).unwrap_or(d);
+    c.chunk_size = u("chunk_size", c.chunk_size);
+    c.n_action_steps = u("n_action_steps", c.n_action_steps);
+    c.dim_model = u("dim_model", c.dim_model);
+    c.n_heads = u("n_heads", c.n_heads);
+    c.dim_feedforward = u("dim_feedforward", c.dim_feedforward);
+    c.n_encoder_layers = u("n_encoder_layers", c.n_encoder_layers);
+    c.n_decoder_layers = u("n_decoder_layers", c.n_decoder_layers);
+    c.n_vae_encoder_layers = u("n_vae_encoder_layers", c.n_vae_encoder_layers);
+    c.latent_dim = u("latent_dim", c.latent_dim);
+    c.use_vae = b("use_vae", c.use_vae);
+    c.pre_norm = b("pre_norm", c.pre_norm);
+    c.replace_final_stride_with_dilation = b("replace_final_stride_with_dilation", false);
+    c.dropout = f("dropout", c.dropout);
+    c.kl_weight = f("kl_weight", c.kl_weight);
+    c.temporal_ensemble_coeff = v.get("temporal_ensemble_coeff").and_then(Value::as_f64);
+    c.feedforward_activation = match v
+        .get("feedforward_activation")
+        .and_then(Value::as_str)
+        .unwrap_or("relu")
+    {
+        "relu" => Activation::Relu,
+        "gelu" => Activation::Gelu,
+        "glu" => Activation::Glu,
+        other => return Err(ckpt_err(path, format!("feedforward_activation `{other}`"))),
+    };
+    if u("n_obs_steps", 1) != 1 {
+        return Err(ckpt_err(path, "ACT supports n_obs_steps = 1 only"));
+    }
+    if let Some(bb) = v
+        .get("vision_backbone")
+        .and_then(Value::as_str)
+        .filter(|b| *b != "resnet18")
+    {
+        return Err(ckpt_err(
+            path,
+            format!("vision_backbone `{bb}`: only resnet18 is supported"),
+        ));
+    }
+    c.validate()?;
+    Ok((c, cameras))
+}
+
+/// The transforms a policy applies: inputs normalized, the action unnormalized.
+#[derive(Debug, Clone)]
+pub struct Normalization {
+    pub inputs: BTreeMap<String, Affine>,
+    pub action: Affine,
+}
+
+/// The processor step named `registry`, with its config and state file.
+fn step(dir: &Path, file: &str, registry: &str) -> Result<(Value, PathBuf, PathBuf), InferError> {
+    let path = dir.join(file);
+    let v = read_json(&path)?;
+    let steps = v
+        .get("steps")
+        .and_then(Value::as_array)
+        .ok_or_else(|| ckpt_err(&path, "missing `steps`"))?;
+    let s = steps
+        .iter()
+        .find(|s| s.get("registry_name").and_then(Value::as_str) == Some(registry))
+        .ok_or_else(|| {
+            ckpt_err(
+                &path,
+                format!("no `{registry}` step: the checkpoint carries no normalization"),
+            )
+        })?;
+    let state = s
+        .get("state_file")
+        .and_then(Value::as_str)
+        .ok_or_else(|| ckpt_err(&path, format!("`{registry}` has no state_file")))?;
+    Ok((
+        s.get("config").cloned().unwrap_or(Value::Null),
+        path,
+        dir.join(state),
+    ))
+}
+
+fn modes(cfg: &Value, path: &Path) -> Result<BTreeMap<String, (Mode, usize)>, InferError> {
+    let map = cfg
+        .get("norm_map")
+        .and_then(Value::as_object)
+        .ok_or_else(|| ckpt_err(path, "missing `norm_map`"))?;
+    let feats = cfg
+        .get("features")
+        .and_then(Value::as_object)
+        .ok_or_else(|| ckpt_err(path, "missing `features`"))?;
+    let mut out = BTreeMap::new();
+    for (k, f) in feats {
+        let ty = f.get("type").and_then(Value::as_str).unwrap_or("");
+        let mode = match map.get(ty).and_then(Value::as_str) {
+            Some(m) => Mode::parse(m, path)?,
+            None => Mode::Identity,
+        };
+        let dim = if ty == "VISUAL" {
+            3
+        } else {
+            f.pointer("/shape/0").and_then(Value::as_u64).unwrap_or(0) as usize
+        };
+        out.insert(k.clone(), (mode, dim));
+    }
+    Ok(out)
+}
+
+pub fn read_normalization(dir: &Path, config: &ActConfig) -> Result<Normalization, InferError> {
+    let (pre, pre_path, pre_state) = step(dir, "policy_preprocessor.json", "normalizer_processor")?;
+    let eps = pre.get("eps").and_then(Value::as_f64).unwrap_or(1e-8) as f32;
+    let stats = read_stats(&pre_state)?;
+    let mut inputs = BTreeMap::new();
+    let m = modes(&pre, &pre_path)?;
+    let mut wanted: Vec<String> = config.features.cameras.clone();
+    if config.features.state_dim.is_some() {
+        wanted.push(STATE.into());
+    }
+    if config.features.env_state_dim.is_some() {
+        wanted.push(ENV_STATE.into());
+    }
+    for key in wanted {
+        let (mode, dim) = *m.get(&key).ok_or_else(|| {
+            ckpt_err(
+                &pre_path,
+                format!("the normalizer does not list input `{key}`"),
+            )
+        })?;
+        inputs.insert(
+            key.clone(),
+            normalizer(&stats, &key, mode, eps, dim, &pre_state)?,
+        );
+    }
+    let (post, post_path, post_state) =
+        step(dir, "policy_postprocessor.json", "unnormalizer_processor")?;
+    let eps = post.get("eps").and_then(Value::as_f64).unwrap_or(1e-8) as f32;
+    let (mode, dim) = *modes(&post, &post_path)?
+        .get(ACTION)
+        .ok_or_else(|| ckpt_err(&post_path, "the unnormalizer does not list `action`"))?;
+    let action = unnormalizer(
+        &read_stats(&post_state)?,
+        ACTION,
+        mode,
+        eps,
+        dim,
+        &post_state,
+    )?;
+    Ok(Normalization { inputs, action })
+}

@@ -1,0 +1,173 @@
+//! LeRobot's normalizer and unnormalizer processors: per feature MEAN_STD `(x - mean) / (std + eps)`
+//! (inverse `x * std + mean`), MIN_MAX to [-1, 1] (a zero range replaced by eps), or IDENTITY. A
+//! feature whose mode needs statistics that the checkpoint lacks is an error at load, never a
+//! silent pass-through (LeRobot passes such features through unchanged).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use crate::{InferError, ckpt_err};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    Identity,
+    MeanStd,
+    MinMax,
+}
+
+impl Mode {
+    pub fn parse(s: &str, path: &Path) -> Result<Self, InferError> {
+        match s {
+            "IDENTITY" => Ok(Mode::Identity),
+            "MEAN_STD" => Ok(Mode::MeanStd),
+            "MIN_MAX" => Ok(Mode::MinMax),
+            other => Err(ckpt_err(
+                path,
+                format!(
+                    "normalization mode `{other}` is not supported (MEAN_STD, MIN_MAX, IDENTITY)"
+                ),
+            )),
+        }
+    }
+}
+
+/// One feature's transform: `y = x * scale + shift` elementwise (channel-wise for images).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Affine {
+    pub scale: Vec<f32>,
+    pub shift: Vec<f32>,
+}
+
+impl Affine {
+    pub fn apply(&self, x: &mut [f32]) {
+        let n = self.scale.len();
+        for (i, v) in x.iter_mut().enumerate() {
+            *v = *v * self.scale[i % n] + self.shift[i % n];
+        }
+    }
+
+    /// Channel-wise over a CHW image.
+    pub fn apply_chw(&self, x: &mut [f32], plane: usize) {
+        for (c, chunk) in x.chunks_mut(plane).enumerate() {
+            let (s, b) = (self.scale[c], self.shift[c]);
+            chunk.iter_mut().for_each(|v| *v = *v * s + b);
+        }
+    }
+}
+
+/// Reads a processor's state file: flat `"<feature>.<stat>"` tensors.
+pub fn read_stats(path: &Path) -> Result<BTreeMap<String, Vec<f32>>, InferError> {
+    let bytes = std::fs::read(path).map_err(|e| ckpt_err(path, e.to_string()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| ckpt_err(path, format!("not a safetensors file: {e}")))?;
+    let mut out = BTreeMap::new();
+    for (k, v) in st.tensors() {
+        let data: Vec<f32> = match v.dtype() {
+            safetensors::Dtype::F32 => v
+                .data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+            safetensors::Dtype::F64 => v
+                .data()
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as f32)
+                .collect(),
+            d => return Err(ckpt_err(path, format!("`{k}` is {d:?}, expected F32"))),
+        };
+        out.insert(k, data);
+    }
+    Ok(out)
+}
+
+/// The forward (normalize) transform of `key`, from its stats.
+pub fn normalizer(
+    stats: &BTreeMap<String, Vec<f32>>,
+    key: &str,
+    mode: Mode,
+    eps: f32,
+    dim: usize,
+    path: &Path,
+) -> Result<Affine, InferError> {
+    let get = |stat: &str| -> Result<&Vec<f32>, InferError> {
+        let v = stats.get(&format!("{key}.{stat}")).ok_or_else(|| {
+            ckpt_err(
+                path,
+                format!("missing statistic `{key}.{stat}` ({mode:?} normalization needs it)"),
+            )
+        })?;
+        if v.len() != dim {
+            return Err(ckpt_err(
+                path,
+                format!(
+                    "`{key}.{stat}` has {} values, the feature needs {dim}",
+                    v.len()
+                ),
+            ));
+        }
+        Ok(v)
+    };
+    Ok(match mode {
+        Mode::Identity => Affine {
+            scale: vec![1.0; dim],
+            shift: vec![0.0; dim],
+        },
+        Mode::MeanStd => {
+            let (mean, std) = (get("mean")?, get("std")?);
+            let scale: Vec<f32> = std.iter().map(|s| 1.0 / (s + eps)).collect();
+            let shift = mean.iter().zip(&scale).map(|(m, s)| -m * s).collect();
+            Affine { scale, shift }
+        }
+        Mode::MinMax => {
+            let (lo, hi) = (get("min")?, get("max")?);
+            let range: Vec<f32> = lo
+                .iter()
+                .zip(hi)
+                .map(|(l, h)| if h - l == 0.0 { eps } else { h - l })
+                .collect();
+            let scale: Vec<f32> = range.iter().map(|r| 2.0 / r).collect();
+            let shift = lo.iter().zip(&scale).map(|(l, s)| -l * s - 1.0).collect();
+            Affine { scale, shift }
+        }
+    })
+}
+
+/// The inverse (unnormalize) transform of `key`: MEAN_STD `x * std + mean`, MIN_MAX
+/// `(x + 1) / 2 * range + min`.
+pub fn unnormalizer(
+    stats: &BTreeMap<String, Vec<f32>>,
+    key: &str,
+    mode: Mode,
+    eps: f32,
+    dim: usize,
+    path: &Path,
+) -> Result<Affine, InferError> {
+    let get = |stat: &str| -> Result<&Vec<f32>, InferError> {
+        stats
+            .get(&format!("{key}.{stat}"))
+            .filter(|v| v.len() == dim)
+            .ok_or_else(|| ckpt_err(path, format!("missing statistic `{key}.{stat}` of {dim} values ({mode:?} unnormalization needs it)")))
+    };
+    Ok(match mode {
+        Mode::Identity => Affine {
+            scale: vec![1.0; dim],
+            shift: vec![0.0; dim],
+        },
+        Mode::MeanStd => Affine {
+            scale: get("std")?.clone(),
+            shift: get("mean")?.clone(),
+        },
+        Mode::MinMax => {
+            let (lo, hi) = (get("min")?, get("max")?);
+            let range: Vec<f32> = lo
+                .iter()
+                .zip(hi)
+                .map(|(l, h)| if h - l == 0.0 { eps } else { h - l })
+                .collect();
+            Affine {
+                scale: range.iter().map(|r| r / 2.0).collect(),
+                shift: lo.iter().zip(&range).map(|(l, r)| l + r / 2.0).collect(),
+            }
+        }
+    })
+}

@@ -1,0 +1,254 @@
+//! The policy: a checkpoint loaded for control. Observations come in robot units (joint state,
+//! optional environment state, uint8 HxWx3 camera images); actions go out in robot units.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::path::Path;
+
+use act_model::{Act, ActConfig, ActInput};
+use burn::tensor::{Device, Tensor, TensorData};
+
+use crate::checkpoint::{
+    CameraShapes, ENV_STATE, Normalization, STATE, read_config, read_normalization,
+};
+use crate::ensemble::TemporalEnsembler;
+use crate::{InferError, ckpt_err};
+
+/// A camera frame as it comes off the camera: packed RGB24, row-major HxWx3.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Image {
+    pub height: usize,
+    pub width: usize,
+    pub rgb: Vec<u8>,
+}
+
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Observation {
+    pub state: Option<Vec<f32>>,
+    pub env_state: Option<Vec<f32>>,
+    /// By camera key (`observation.images.<cam>`).
+    pub images: BTreeMap<String, Image>,
+}
+
+pub struct Policy {
+    pub model: Act,
+    pub config: ActConfig,
+    cameras: CameraShapes,
+    norm: Normalization,
+    device: Device,
+    queue: VecDeque<Vec<f32>>,
+    ensembler: Option<TemporalEnsembler>,
+}
+
+impl Policy {
+    /// Loads a checkpoint directory (LeRobot's `save_pretrained` layout, which act-train writes too).
+    pub fn load(dir: &Path, device: &Device) -> Result<Self, InferError> {
+        let (config, cameras) = read_config(&dir.join("config.json"))?;
+        let norm = read_normalization(dir, &config)?;
+        let mut model = Act::new(&config, device)?;
+        model.load_lerobot(&dir.join("model.safetensors"))?;
+        let ensembler = config
+            .temporal_ensemble_coeff
+            .map(|c| TemporalEnsembler::new(c, config.chunk_size));
+        Ok(Self {
+            model,
+            config,
+            cameras,
+            norm,
+            device: device.clone(),
+            queue: VecDeque::new(),
+            ensembler,
+        })
+    }
+
+    /// Switches to temporal ensembling with `coeff` (which executes one step per prediction, so
+    /// n_action_steps becomes 1), or back to the action queue with None.
+    pub fn set_temporal_ensemble(&mut self, coeff: Option<f64>) {
+        self.config.temporal_ensemble_coeff = coeff;
+        if coeff.is_some() {
+            self.config.n_action_steps = 1;
+        }
+        self.ensembler = coeff.map(|c| TemporalEnsembler::new(c, self.config.chunk_size));
+        self.reset();
+    }
+
+    pub fn set_n_action_steps(&mut self, n: usize) -> Result<(), InferError> {
+        if n == 0 || n > self.config.chunk_size {
+            return Err(InferError::Observation(format!(
+                "n_action_steps {n} must be in 1..={}",
+                self.config.chunk_size
+            )));
+        }
+        self.config.n_action_steps = n;
+        self.reset();
+        Ok(())
+    }
+
+    /// Call at every episode start.
+    pub fn reset(&mut self) {
+        self.queue.clear();
+        if let Some(e) = &mut self.ensembler {
+            e.reset();
+        }
+    }
+
+    /// One action for this control tick.
+    pub fn select_action(&mut self, obs: &Observation) -> Result<Vec<f32>, InferError> {
+        if self.ensembler.is_some() {
+            let chunk = self.predict_chunk(obs)?;
+            let e = self
+                .ensembler
+                .as_mut()
+                .ok_or_else(|| InferError::Observation("no ensembler".into()))?;
+            return Ok(e.update(&chunk));
+        }
+        if self.queue.is_empty() {
+            let chunk = self.predict_chunk(obs)?;
+            self.queue
+                .extend(chunk.into_iter().take(self.config.n_action_steps));
+        }
+        self.queue
+            .pop_front()
+            .ok_or_else(|| InferError::Observation("empty action queue".into()))
+    }
+
+    /// The whole chunk predicted from `obs`, unnormalized: `chunk_size` actions.
+    pub fn predict_chunk(&self, obs: &Observation) -> Result<Vec<Vec<f32>>, InferError> {
+        let input = self.input(std::slice::from_ref(obs))?;
+        let a = self.model.forward(&input, false, None)?.actions;
+        let mut v = a
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .map_err(|e| InferError::Observation(format!("{e:?}")))?;
+        self.norm.action.apply(&mut v);
+        Ok(v.chunks(self.config.features.action_dim)
+            .map(<[f32]>::to_vec)
+            .collect())
+    }
+
+    fn vector(
+        &self,
+        key: &str,
+        v: Option<&Vec<f32>>,
+        dim: Option<usize>,
+        obs_n: usize,
+        out: &mut Vec<f32>,
+    ) -> Result<(), InferError> {
+        let (Some(dim), Some(v)) = (dim, v) else {
+            return match dim {
+                Some(_) => Err(InferError::Observation(format!(
+                    "observation {obs_n} lacks `{key}`, which the policy reads"
+                ))),
+                None => Ok(()),
+            };
+        };
+        if v.len() != dim {
+            return Err(InferError::Observation(format!(
+                "`{key}` has {} values, the policy expects {dim}",
+                v.len()
+            )));
+        }
+        if let Some(p) = v.iter().position(|x| !x.is_finite()) {
+            return Err(InferError::Observation(format!("`{key}`[{p}] is {}", v[p])));
+        }
+        let start = out.len();
+        out.extend_from_slice(v);
+        self.norm.inputs[key].apply(&mut out[start..]);
+        Ok(())
+    }
+
+    /// Observations to the model's normalized batch.
+    pub fn input(&self, obs: &[Observation]) -> Result<ActInput, InferError> {
+        let b = obs.len();
+        let f = &self.config.features;
+        let (mut state, mut env) = (Vec::new(), Vec::new());
+        let mut images: Vec<Vec<f32>> = vec![Vec::new(); self.cameras.len()];
+        for (n, o) in obs.iter().enumerate() {
+            self.vector(STATE, o.state.as_ref(), f.state_dim, n, &mut state)?;
+            self.vector(
+                ENV_STATE,
+                o.env_state.as_ref(),
+                f.env_state_dim,
+                n,
+                &mut env,
+            )?;
+            for (ci, (key, [_, h, w])) in self.cameras.iter().enumerate() {
+                let img = o.images.get(key).ok_or_else(|| {
+                    InferError::Observation(format!("observation {n} lacks camera `{key}`"))
+                })?;
+                if img.rgb.len() != img.height * img.width * 3 {
+                    return Err(InferError::Observation(format!(
+                        "`{key}`: {} bytes for {}x{}x3",
+                        img.rgb.len(),
+                        img.height,
+                        img.width
+                    )));
+                }
+                let start = images[ci].len();
+                push_chw(img, (*h, *w), &mut images[ci]);
+                self.norm.inputs[key].apply_chw(&mut images[ci][start..], h * w);
+            }
+        }
+        let d = &self.device;
+        let t2 = |v: Vec<f32>, dim: usize| Tensor::<2>::from_data(TensorData::new(v, [b, dim]), d);
+        Ok(ActInput {
+            state: f.state_dim.map(|dim| t2(state, dim)),
+            env_state: f.env_state_dim.map(|dim| t2(env, dim)),
+            images: images
+                .into_iter()
+                .zip(&self.cameras)
+                .map(|(v, (_, [c, h, w]))| {
+                    Tensor::<4>::from_data(TensorData::new(v, [b, *c, *h, *w]), d)
+                })
+                .collect(),
+            action: None,
+            action_is_pad: None,
+        })
+    }
+}
+
+/// uint8 HxWx3 (resized to `size` when it differs) to float CHW in [0, 1], appended.
+fn push_chw(img: &Image, size: (usize, usize), out: &mut Vec<f32>) {
+    let (h, w) = size;
+    let resized;
+    let rgb: &[u8] = if (img.height, img.width) == (h, w) {
+        &img.rgb
+    } else {
+        let src = image::RgbImage::from_raw(img.width as u32, img.height as u32, img.rgb.clone())
+            .unwrap_or_default();
+        resized = image::imageops::resize(
+            &src,
+            w as u32,
+            h as u32,
+            image::imageops::FilterType::Triangle,
+        )
+        .into_raw();
+        &resized
+    };
+    let base = out.len();
+    out.resize(base + 3 * h * w, 0.0);
+    let plane = h * w;
+    for (p, px) in rgb.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            out[base + c * plane + p] = px[c] as f32 / 255.0;
+        }
+    }
+}
+
+/// Errors from a directory that is not a checkpoint, for callers that probe.
+pub fn require_checkpoint(dir: &Path) -> Result<(), InferError> {
+    for f in [
+        "config.json",
+        "model.safetensors",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+    ] {
+        if !dir.join(f).exists() {
+            return Err(ckpt_err(
+                &dir.join(f),
+                "missing: not a LeRobot/act-rs checkpoint directory",
+            ));
+        }
+    }
+    Ok(())
+}
