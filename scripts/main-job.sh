@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The main job until training lands: inspect, check and sample the bundled LeRobot datasets with
-# act-data, leaving the results in out/main-job/.
+# act-data, import the bundled ALOHA HDF5 episodes and audit them, leaving the results in
+# out/main-job/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-system.sh
@@ -17,5 +18,8 @@ set -x
 "$bin" validate tests/fixtures/v30_state
 "$bin" sample "$ds" --index 15 --chunk-size 10 --out "$out/sample-15.safetensors"
 "$bin" plot "$ds" --episode 2 --chunks 3 --chunk-size 8 --out "$out/chunks.png"
+rm -rf "$out/aloha" "$out/aloha.audit.json"
+"$bin" convert --from aloha-hdf5 tests/fixtures/aloha_hdf5 "$out/aloha" --task "transfer the cube"
+"$bin" audit "$out/aloha"
 set +x
 echo "main job done: results in $out/"

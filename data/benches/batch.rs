@@ -102,10 +102,10 @@ fn main() -> anyhow::Result<()> {
             let t = Instant::now();
             let mut n = 0;
             for b in loader.epoch(epoch, 0) {
-                let b = b?;
+                let mut b = b?;
                 // Into burn tensors, as the training loop receives them.
-                let img = b.float::<4>("observation.images.top", &device)?;
-                let act = b.float::<3>("action", &device)?;
+                let img = b.take_float::<4>("observation.images.top", &device)?;
+                let act = b.take_float::<3>("action", &device)?;
                 let pad = b.bool::<2>("action_is_pad", &device)?;
                 let st = b.float::<2>("observation.state", &device)?;
                 std::hint::black_box((img, act, pad, st));

@@ -93,6 +93,23 @@ impl Batch {
         }
     }
 
+    /// Moves a float entry out of the batch into a rank-`D` tensor, without copying it on the host
+    /// (the hot path of a training step; `float` keeps the batch whole).
+    pub fn take_float<const D: usize>(&mut self, key: &str, device: &Device) -> Result<Tensor<D>> {
+        self.entry::<D>(key)?;
+        match self.entries.remove(key).map(|t| (t.shape, t.data)) {
+            Some((shape, HostData::F32(v))) => {
+                Ok(Tensor::from_data(TensorData::new(v, shape), device))
+            }
+            Some((shape, data)) => {
+                self.entries
+                    .insert(key.to_string(), HostTensor { shape, data });
+                Err(DataError::Invalid(format!("`{key}` is not a float entry")))
+            }
+            None => Err(DataError::Invalid(format!("batch has no `{key}`"))),
+        }
+    }
+
     /// A bool entry (`*_is_pad`) as a rank-`D` tensor on `device`.
     pub fn bool<const D: usize>(&self, key: &str, device: &Device) -> Result<Tensor<D, Bool>> {
         let t = self.entry::<D>(key)?;

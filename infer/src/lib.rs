@@ -5,6 +5,7 @@
 //! observation in robot units and returns one action in robot units, with LeRobot's two execution
 //! modes: the action queue and temporal ensembling ([`ensemble::TemporalEnsembler`]).
 
+pub mod bench;
 pub mod checkpoint;
 pub mod ensemble;
 pub mod normalize;

@@ -57,27 +57,9 @@ impl Affine {
 
 /// Reads a processor's state file: flat `"<feature>.<stat>"` tensors.
 pub fn read_stats(path: &Path) -> Result<BTreeMap<String, Vec<f32>>, InferError> {
-    let bytes = std::fs::read(path).map_err(|e| ckpt_err(path, e.to_string()))?;
-    let st = safetensors::SafeTensors::deserialize(&bytes)
-        .map_err(|e| ckpt_err(path, format!("not a safetensors file: {e}")))?;
-    let mut out = BTreeMap::new();
-    for (k, v) in st.tensors() {
-        let data: Vec<f32> = match v.dtype() {
-            safetensors::Dtype::F32 => v
-                .data()
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect(),
-            safetensors::Dtype::F64 => v
-                .data()
-                .chunks_exact(8)
-                .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as f32)
-                .collect(),
-            d => return Err(ckpt_err(path, format!("`{k}` is {d:?}, expected F32"))),
-        };
-        out.insert(k, data);
-    }
-    Ok(out)
+    let named = act_model::weights::read_safetensors_f32(path)
+        .map_err(|e| ckpt_err(path, e.to_string()))?;
+    Ok(named.into_iter().map(|(k, (_, v))| (k, v)).collect())
 }
 
 /// The forward (normalize) transform of `key`, from its stats.

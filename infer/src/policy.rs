@@ -40,12 +40,25 @@ pub struct Policy {
 }
 
 impl Policy {
-    /// Loads a checkpoint directory (LeRobot's `save_pretrained` layout, which act-train writes too).
+    /// Loads a checkpoint directory (LeRobot's `save_pretrained` layout, which act-train writes
+    /// too), with the frozen batch norms folded into the convolutions.
     pub fn load(dir: &Path, device: &Device) -> Result<Self, InferError> {
+        Self::load_with(dir, device, true)
+    }
+
+    /// [`Policy::load`], choosing whether to fold the batch norms (for measuring what it buys).
+    pub fn load_with(
+        dir: &Path,
+        device: &Device,
+        fold_batch_norm: bool,
+    ) -> Result<Self, InferError> {
         let (config, cameras) = read_config(&dir.join("config.json"))?;
         let norm = read_normalization(dir, &config)?;
         let mut model = Act::new(&config, device)?;
         model.load_lerobot(&dir.join("model.safetensors"))?;
+        if fold_batch_norm {
+            model.fold_batch_norm();
+        }
         let ensembler = config
             .temporal_ensemble_coeff
             .map(|c| TemporalEnsembler::new(c, config.chunk_size));
@@ -159,7 +172,6 @@ impl Policy {
 
     /// Observations to the model's normalized batch.
     pub fn input(&self, obs: &[Observation]) -> Result<ActInput, InferError> {
-        let b = obs.len();
         let f = &self.config.features;
         let (mut state, mut env) = (Vec::new(), Vec::new());
         let mut images: Vec<Vec<f32>> = vec![Vec::new(); self.cameras.len()];
@@ -184,14 +196,82 @@ impl Policy {
                         img.width
                     )));
                 }
-                let start = images[ci].len();
                 push_chw(img, (*h, *w), &mut images[ci]);
-                self.norm.inputs[key].apply_chw(&mut images[ci][start..], h * w);
             }
+        }
+        Ok(self.tensors(obs.len(), state, env, images))
+    }
+
+    /// A batch under LeRobot's key names (`observation.state` [B, S],
+    /// `observation.environment_state` [B, E], `observation.images.<cam>` [B, 3, H, W] float in
+    /// [0, 1], robot units) to the normalized model input.
+    pub fn input_from_batch(
+        &self,
+        batch: &BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+    ) -> Result<ActInput, InferError> {
+        let f = &self.config.features;
+        let mut b: Option<usize> = None;
+        let mut take = |key: &str, want: &[usize]| -> Result<Vec<f32>, InferError> {
+            let (shape, v) = batch
+                .get(key)
+                .ok_or_else(|| InferError::Observation(format!("the batch lacks `{key}`")))?;
+            if shape.len() != want.len() + 1 || shape[1..] != *want {
+                return Err(InferError::Observation(format!(
+                    "`{key}` has shape {shape:?}, expected [B, {want:?}]"
+                )));
+            }
+            let bs = *b.get_or_insert(shape[0]);
+            if bs != shape[0] {
+                return Err(InferError::Observation(format!(
+                    "`{key}` has batch size {}, the other inputs {bs}",
+                    shape[0]
+                )));
+            }
+            if let Some(p) = v.iter().position(|x| !x.is_finite()) {
+                return Err(InferError::Observation(format!(
+                    "`{key}` holds {} at flat index {p}",
+                    v[p]
+                )));
+            }
+            Ok(v.clone())
+        };
+        let mut state = match f.state_dim {
+            Some(d) => take(STATE, &[d])?,
+            None => Vec::new(),
+        };
+        let mut env = match f.env_state_dim {
+            Some(d) => take(ENV_STATE, &[d])?,
+            None => Vec::new(),
+        };
+        let mut images = Vec::new();
+        for (key, chw) in &self.cameras {
+            images.push(take(key, chw)?);
+        }
+        let b = b.ok_or_else(|| InferError::Observation("empty batch".into()))?;
+        if let Some(a) = self.norm.inputs.get(STATE) {
+            a.apply(&mut state);
+        }
+        if let Some(a) = self.norm.inputs.get(ENV_STATE) {
+            a.apply(&mut env);
+        }
+        Ok(self.tensors(b, state, env, images))
+    }
+
+    /// The model input from normalized vectors and CHW images in [0, 1] (normalized here).
+    fn tensors(
+        &self,
+        b: usize,
+        state: Vec<f32>,
+        env: Vec<f32>,
+        mut images: Vec<Vec<f32>>,
+    ) -> ActInput {
+        let f = &self.config.features;
+        for (img, (key, [_, h, w])) in images.iter_mut().zip(&self.cameras) {
+            self.norm.inputs[key].apply_chw(img, h * w);
         }
         let d = &self.device;
         let t2 = |v: Vec<f32>, dim: usize| Tensor::<2>::from_data(TensorData::new(v, [b, dim]), d);
-        Ok(ActInput {
+        ActInput {
             state: f.state_dim.map(|dim| t2(state, dim)),
             env_state: f.env_state_dim.map(|dim| t2(env, dim)),
             images: images
@@ -203,7 +283,72 @@ impl Policy {
                 .collect(),
             action: None,
             action_is_pad: None,
+        }
+    }
+
+    /// Actions `[B, chunk, A]` for a batch under LeRobot's key names, unnormalized.
+    pub fn predict_batch(
+        &self,
+        batch: &BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+    ) -> Result<(Vec<usize>, Vec<f32>), InferError> {
+        let input = self.input_from_batch(batch)?;
+        let a = self.model.forward(&input, false, None)?.actions;
+        let shape = a.dims().to_vec();
+        let mut v = a
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .map_err(|e| InferError::Observation(format!("{e:?}")))?;
+        self.norm.action.apply(&mut v);
+        Ok((shape, v))
+    }
+
+    /// A policy with random weights and identity normalization, for benchmarks.
+    pub fn random(
+        config: ActConfig,
+        cameras: CameraShapes,
+        device: &Device,
+        fold_batch_norm: bool,
+    ) -> Result<Self, InferError> {
+        let mut model = Act::new(&config, device)?;
+        if fold_batch_norm {
+            model.fold_batch_norm();
+        }
+        let f = &config.features;
+        let identity = |d: usize| crate::normalize::Affine {
+            scale: vec![1.0; d],
+            shift: vec![0.0; d],
+        };
+        let mut inputs = BTreeMap::new();
+        if let Some(d) = f.state_dim {
+            inputs.insert(STATE.to_string(), identity(d));
+        }
+        if let Some(d) = f.env_state_dim {
+            inputs.insert(ENV_STATE.to_string(), identity(d));
+        }
+        for (k, _) in &cameras {
+            inputs.insert(k.clone(), identity(3));
+        }
+        let norm = Normalization {
+            inputs,
+            action: identity(f.action_dim),
+        };
+        let ensembler = config
+            .temporal_ensemble_coeff
+            .map(|c| TemporalEnsembler::new(c, config.chunk_size));
+        Ok(Self {
+            model,
+            config,
+            cameras,
+            norm,
+            device: device.clone(),
+            queue: VecDeque::new(),
+            ensembler,
         })
+    }
+
+    pub fn cameras(&self) -> &CameraShapes {
+        &self.cameras
     }
 }
 

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use act_infer::ensemble::TemporalEnsembler;
 use act_infer::{Observation, Policy};
+use act_model::weights::{read_safetensors_f32, write_safetensors_f32};
 use burn::tensor::Device;
 
 fn fixtures() -> PathBuf {
@@ -14,23 +15,7 @@ fn fixtures() -> PathBuf {
 }
 
 fn read(path: &Path) -> BTreeMap<String, (Vec<usize>, Vec<f32>)> {
-    let bytes = std::fs::read(path).unwrap();
-    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    st.tensors()
-        .into_iter()
-        .map(|(k, v)| {
-            (
-                k,
-                (
-                    v.shape().to_vec(),
-                    v.data()
-                        .chunks_exact(4)
-                        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-                        .collect(),
-                ),
-            )
-        })
-        .collect()
+    read_safetensors_f32(path).unwrap()
 }
 
 #[test]
@@ -109,27 +94,9 @@ fn missing_statistic_is_an_error() {
     let p = tmp
         .path()
         .join("policy_preprocessor_step_3_normalizer_processor.safetensors");
-    let f = read(&p);
-    let kept: Vec<(String, Vec<usize>, Vec<u8>)> = f
-        .into_iter()
-        .filter(|(k, _)| k != "observation.state.std")
-        .map(|(k, (s, v))| (k, s, v.iter().flat_map(|x| x.to_le_bytes()).collect()))
-        .collect();
-    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = kept
-        .iter()
-        .map(|(k, s, b)| {
-            (
-                k.clone(),
-                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
-                    .unwrap(),
-            )
-        })
-        .collect();
-    std::fs::write(
-        &p,
-        safetensors::serialize(views, None::<std::collections::HashMap<String, String>>).unwrap(),
-    )
-    .unwrap();
+    let mut f = read(&p);
+    f.remove("observation.state.std");
+    write_safetensors_f32(&p, &f, None).unwrap();
     let e = Policy::load(tmp.path(), &Device::flex())
         .err()
         .expect("must fail")

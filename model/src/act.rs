@@ -82,6 +82,14 @@ impl Act {
         })
     }
 
+    /// Prepares the network for inference: folds the frozen batch norms into the convolutions.
+    /// Do not train or save (in LeRobot's names) a folded network.
+    pub fn fold_batch_norm(&mut self) {
+        if let Some(b) = &mut self.backbone {
+            b.fold_batch_norm();
+        }
+    }
+
     /// The forward pass. With `train` and `use_vae` and actions given, the VAE encoder gives the
     /// latent, sampled with `noise` (`[B, latent_dim]`, drawn from N(0, 1) when None); otherwise the
     /// latent is zero, as at inference.

@@ -17,6 +17,9 @@ pub struct FrozenBatchNorm2d {
     pub bias: Param<Tensor<1>>,
     pub running_mean: Param<Tensor<1>>,
     pub running_var: Param<Tensor<1>>,
+    /// Set once the layer has been folded into the convolution before it: then it is the identity.
+    #[module(skip)]
+    pub folded: bool,
 }
 
 pub const BN_EPS: f64 = 1e-5;
@@ -32,6 +35,7 @@ impl FrozenBatchNorm2d {
             bias: buffer(Tensor::zeros([channels], device)),
             running_mean: buffer(Tensor::zeros([channels], device)),
             running_var: buffer(Tensor::ones([channels], device)),
+            folded: false,
         }
     }
 
@@ -44,10 +48,31 @@ impl FrozenBatchNorm2d {
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        if self.folded {
+            return x;
+        }
         let (scale, shift) = self.scale_shift();
         let c = scale.dims()[0];
         x * scale.reshape([1, c, 1, 1]) + shift.reshape([1, c, 1, 1])
     }
+}
+
+/// Folds `bn` into `conv` for inference: `W' = W * scale` per output channel, `b' = shift`.
+/// The network computes the same function with one pass less over every feature map.
+fn fold(conv: &mut Conv2d, bn: &mut FrozenBatchNorm2d) {
+    if bn.folded {
+        return;
+    }
+    let (scale, shift) = bn.scale_shift();
+    let c = scale.dims()[0];
+    let w = conv.weight.val() * scale.reshape([c, 1, 1, 1]);
+    let b = match &conv.bias {
+        Some(b) => b.val() * bn.scale_shift().0 + shift,
+        None => shift,
+    };
+    conv.weight = Param::from_tensor(w).set_require_grad(false);
+    conv.bias = Some(Param::from_tensor(b).set_require_grad(false));
+    bn.folded = true;
 }
 
 fn conv(cin: usize, cout: usize, k: usize, stride: usize, pad: usize, device: &Device) -> Conv2d {
@@ -133,6 +158,25 @@ impl ResNet18 {
             layer2: layer(64, 128, 2),
             layer3: layer(128, 256, 2),
             layer4: layer(256, 512, 2),
+        }
+    }
+
+    /// Folds every frozen batch norm into its convolution (inference only: the folded weights
+    /// no longer train, and LeRobot's names no longer describe them).
+    pub fn fold_batch_norm(&mut self) {
+        fold(&mut self.conv1, &mut self.bn1);
+        for b in self
+            .layer1
+            .iter_mut()
+            .chain(&mut self.layer2)
+            .chain(&mut self.layer3)
+            .chain(&mut self.layer4)
+        {
+            fold(&mut b.conv1, &mut b.bn1);
+            fold(&mut b.conv2, &mut b.bn2);
+            if let Some(d) = &mut b.downsample {
+                fold(&mut d.conv, &mut d.bn);
+            }
         }
     }
 

@@ -29,28 +29,7 @@ pub struct TensorMap {
 
 impl TensorMap {
     pub fn read(path: &Path, device: &Device) -> Result<Self, ModelError> {
-        let bytes = std::fs::read(path)
-            .map_err(|e| ModelError::Weights(format!("{}: {e}", path.display())))?;
-        let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| {
-            ModelError::Weights(format!("{}: not a safetensors file: {e}", path.display()))
-        })?;
-        let mut tensors = BTreeMap::new();
-        for (name, view) in st.tensors() {
-            let data: Vec<f32> = match view.dtype() {
-                safetensors::Dtype::F32 => view
-                    .data()
-                    .chunks_exact(4)
-                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                    .collect(),
-                other => {
-                    return Err(ModelError::Weights(format!(
-                        "{}: `{name}` is {other:?}, expected F32",
-                        path.display()
-                    )));
-                }
-            };
-            tensors.insert(name, (view.shape().to_vec(), data));
-        }
+        let tensors = read_safetensors_f32(path)?;
         Ok(Self {
             file: path.to_path_buf(),
             tensors,
@@ -140,8 +119,74 @@ impl TensorMap {
     }
 }
 
-/// Tensors to write: name -> (shape, data).
+/// Named f32 tensors: name -> (shape, row-major data).
 pub type Named = BTreeMap<String, (Vec<usize>, Vec<f32>)>;
+
+/// Every tensor of a safetensors file as f32 (F32, or F64 narrowed); errors name the file and tensor.
+pub fn read_safetensors_f32(path: &Path) -> Result<Named, ModelError> {
+    let bytes =
+        std::fs::read(path).map_err(|e| ModelError::Weights(format!("{}: {e}", path.display())))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| {
+        ModelError::Weights(format!("{}: not a safetensors file: {e}", path.display()))
+    })?;
+    let mut out = Named::new();
+    for (name, view) in st.tensors() {
+        let d = view.data();
+        let data: Vec<f32> = match view.dtype() {
+            safetensors::Dtype::F32 => d
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+            safetensors::Dtype::F64 => d
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as f32)
+                .collect(),
+            other => {
+                return Err(ModelError::Weights(format!(
+                    "{}: `{name}` is {other:?}, expected F32",
+                    path.display()
+                )));
+            }
+        };
+        out.insert(name, (view.shape().to_vec(), data));
+    }
+    Ok(out)
+}
+
+/// Writes named f32 tensors as safetensors (with `metadata`), through a temporary file and a rename.
+pub fn write_safetensors_f32(
+    path: &Path,
+    named: &Named,
+    metadata: Option<std::collections::HashMap<String, String>>,
+) -> Result<(), ModelError> {
+    let bytes: Vec<(&String, &Vec<usize>, Vec<u8>)> = named
+        .iter()
+        .map(|(k, (s, v))| (k, s, v.iter().flat_map(|x| x.to_le_bytes()).collect()))
+        .collect();
+    let views = bytes
+        .iter()
+        .map(|(k, s, b)| {
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, (*s).clone(), b)
+                .map(|v| ((*k).clone(), v))
+                .map_err(|e| ModelError::Weights(format!("`{k}`: {e}")))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let data =
+        safetensors::serialize(views, metadata).map_err(|e| ModelError::Weights(e.to_string()))?;
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let tmp = dir.join(format!(
+        ".{}.tmp",
+        path.file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("tensors")
+    ));
+    std::fs::write(&tmp, data)
+        .map_err(|e| ModelError::Weights(format!("{}: {e}", tmp.display())))?;
+    std::fs::rename(&tmp, path).map_err(|e| ModelError::Weights(format!("{}: {e}", path.display())))
+}
 
 fn put<const D: usize>(out: &mut Named, name: String, t: Tensor<D>) {
     let shape = t.dims().to_vec();
@@ -546,34 +591,8 @@ impl Act {
 
     /// Writes `model.safetensors` the way LeRobot's `save_pretrained` does (atomically).
     pub fn save_lerobot(&self, path: &Path) -> Result<(), ModelError> {
-        let named = self.lerobot_state_dict();
-        let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = named
-            .into_iter()
-            .map(|(k, (s, v))| (k, s, v.iter().flat_map(|x| x.to_le_bytes()).collect()))
-            .collect();
-        let views = bytes
-            .iter()
-            .map(|(k, s, b)| {
-                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
-                    .map(|v| (k.clone(), v))
-                    .map_err(|e| ModelError::Weights(format!("`{k}`: {e}")))
-            })
-            .collect::<Result<Vec<_>, _>>()?;
         let meta = std::collections::HashMap::from([("format".to_string(), "pt".to_string())]);
-        let data = safetensors::serialize(views, Some(meta))
-            .map_err(|e| ModelError::Weights(e.to_string()))?;
-        let dir = path
-            .parent()
-            .filter(|p| !p.as_os_str().is_empty())
-            .unwrap_or(Path::new("."));
-        let tmp = dir.join(format!(
-            ".{}.tmp",
-            path.file_name().and_then(|n| n.to_str()).unwrap_or("model")
-        ));
-        std::fs::write(&tmp, data)
-            .map_err(|e| ModelError::Weights(format!("{}: {e}", tmp.display())))?;
-        std::fs::rename(&tmp, path)
-            .map_err(|e| ModelError::Weights(format!("{}: {e}", path.display())))
+        write_safetensors_f32(path, &self.lerobot_state_dict(), Some(meta))
     }
 }
 

@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use act_model::loss::act_loss;
-use act_model::weights::Named;
+use act_model::weights::{Named, read_safetensors_f32, write_safetensors_f32};
 use act_model::{Act, ActConfig, ActInput};
 use burn::tensor::{Bool, Device, Tensor, TensorData};
 use safetensors::SafeTensors;
@@ -112,24 +112,7 @@ fn weights_file(case: &str, model: &Act, dir: &Path) -> PathBuf {
     if model.backbone.is_none() {
         return src;
     }
-    let bytes = std::fs::read(&src).unwrap();
-    let st = SafeTensors::deserialize(&bytes).unwrap();
-    let mut all: Named = st
-        .tensors()
-        .into_iter()
-        .map(|(k, v)| {
-            (
-                k,
-                (
-                    v.shape().to_vec(),
-                    v.data()
-                        .chunks_exact(4)
-                        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-                        .collect(),
-                ),
-            )
-        })
-        .collect();
+    let mut all: Named = read_safetensors_f32(&src).unwrap();
     let names: Vec<(String, Vec<usize>)> = model
         .lerobot_state_dict()
         .into_iter()
@@ -140,26 +123,8 @@ fn weights_file(case: &str, model: &Act, dir: &Path) -> PathBuf {
         let v = backbone_value(&name, &shape, k);
         all.insert(name, (shape, v));
     }
-    let blobs: Vec<(String, Vec<usize>, Vec<u8>)> = all
-        .into_iter()
-        .map(|(k, (s, v))| (k, s, v.iter().flat_map(|x| x.to_le_bytes()).collect()))
-        .collect();
-    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = blobs
-        .iter()
-        .map(|(k, s, b)| {
-            (
-                k.clone(),
-                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
-                    .unwrap(),
-            )
-        })
-        .collect();
     let path = dir.join("full.safetensors");
-    std::fs::write(
-        &path,
-        safetensors::serialize(views, None::<std::collections::HashMap<String, String>>).unwrap(),
-    )
-    .unwrap();
+    write_safetensors_f32(&path, &all, None).unwrap();
     path
 }
 
@@ -419,33 +384,8 @@ fn weight_errors_name_the_tensor() {
     .unwrap();
     let model = Act::new(&cfg, &device).unwrap();
     let write = |named: &Named, name: &str| -> PathBuf {
-        let blobs: Vec<(String, Vec<usize>, Vec<u8>)> = named
-            .iter()
-            .map(|(k, (s, v))| {
-                (
-                    k.clone(),
-                    s.clone(),
-                    v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-                )
-            })
-            .collect();
-        let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = blobs
-            .iter()
-            .map(|(k, s, b)| {
-                (
-                    k.clone(),
-                    safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
-                        .unwrap(),
-                )
-            })
-            .collect();
         let p = tmp.path().join(name);
-        std::fs::write(
-            &p,
-            safetensors::serialize(views, None::<std::collections::HashMap<String, String>>)
-                .unwrap(),
-        )
-        .unwrap();
+        write_safetensors_f32(&p, named, None).unwrap();
         p
     };
     let good = model.lerobot_state_dict();

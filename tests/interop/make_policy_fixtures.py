@@ -8,7 +8,9 @@
   state-only ACT (joint state 14 + environment state 7, chunk 10, dim 64), random weights and
   stats; rollout.safetensors holds 25 raw observations and the actions LeRobot's full pipeline
   (preprocessor -> select_action -> postprocessor) returned for them: `queue.actions` with
-  n_action_steps 4, `ensemble.actions` with temporal_ensemble_coeff 0.01 (n_action_steps 1).
+  n_action_steps 4, `ensemble.actions` with temporal_ensemble_coeff 0.01 (n_action_steps 1);
+  predict_input.safetensors is a batch of 3 raw observations and `predict.actions` the chunks
+  LeRobot predicted for them (preprocessor -> predict_action_chunk -> postprocessor).
 - tests/fixtures/ensembler.safetensors: ACTTemporalEnsembler(0.01, 10) fed 30 random chunks
   [1, 10, 14]; `chunks` and the `actions` it returned.
 """
@@ -65,6 +67,13 @@ def main() -> None:
             policy.save_pretrained(d)
             pre.save_pretrained(d)
             post.save_pretrained(d)
+            # A batch for `act-infer predict`: raw observations, LeRobot's unnormalized chunks.
+            pb = {"observation.state": torch.randn(3, 14, generator=g),
+                  "observation.environment_state": torch.randn(3, 7, generator=g)}
+            policy.eval()
+            with torch.no_grad():
+                rollout["predict.actions"] = post(policy.predict_action_chunk(pre(dict(pb))))
+            save_file({k: v.contiguous() for k, v in pb.items()}, str(d / "predict_input.safetensors"))
         policy.eval()
         policy.reset()
         acts = []

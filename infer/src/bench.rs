@@ -1,0 +1,141 @@
+//! `act-infer bench`: latency of one chunk prediction and of `select_action` per control tick, in
+//! both execution modes, with first-call time and peak RSS. Benchmarks print medians; tests never
+//! time anything.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::InferError;
+use crate::policy::{Image, Observation, Policy};
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Latency {
+    pub median_ms: f64,
+    pub p90_ms: f64,
+    pub p99_ms: f64,
+    pub max_ms: f64,
+    /// The control rate this sustains: the worst tick must fit its period (`1000 / max_ms`).
+    pub hz: f64,
+}
+
+impl Latency {
+    fn from(mut ms: Vec<f64>) -> Self {
+        ms.sort_by(f64::total_cmp);
+        let q = |p: f64| ms[((ms.len() - 1) as f64 * p).round() as usize];
+        Self {
+            median_ms: q(0.5),
+            p90_ms: q(0.9),
+            p99_ms: q(0.99),
+            max_ms: q(1.0),
+            hz: 1000.0 / q(1.0),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchReport {
+    pub chunk: Latency,
+    pub select_ensemble: Latency,
+    pub select_queue: Latency,
+    pub first_call_ms: f64,
+    pub peak_rss_mb: f64,
+    pub device: String,
+    pub threads: usize,
+    pub iters: usize,
+    pub config: String,
+}
+
+/// The process's peak resident set (VmHWM), in MB.
+pub fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .map(|l| l.to_string())
+        })
+        .and_then(|l| {
+            l.split_whitespace()
+                .nth(1)
+                .and_then(|kb| kb.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// A fixed pseudo-random observation of the policy's shapes.
+pub fn observation(policy: &Policy) -> Observation {
+    let f = &policy.config.features;
+    let vec = |n: usize, k: usize| {
+        (0..n)
+            .map(|i| ((i * 31 + k) % 17) as f32 / 17.0 - 0.5)
+            .collect()
+    };
+    let images: BTreeMap<String, Image> = policy
+        .cameras()
+        .iter()
+        .map(|(k, [_, h, w])| {
+            let rgb = (0..h * w * 3).map(|i| ((i * 7) % 251) as u8).collect();
+            (
+                k.clone(),
+                Image {
+                    height: *h,
+                    width: *w,
+                    rgb,
+                },
+            )
+        })
+        .collect();
+    Observation {
+        state: f.state_dim.map(|n| vec(n, 1)),
+        env_state: f.env_state_dim.map(|n| vec(n, 2)),
+        images,
+    }
+}
+
+pub fn run(
+    policy: &mut Policy,
+    iters: usize,
+    device: String,
+    threads: usize,
+    config: String,
+) -> Result<BenchReport, InferError> {
+    let obs = observation(policy);
+    let t = Instant::now();
+    policy.predict_chunk(&obs)?;
+    let first_call_ms = t.elapsed().as_secs_f64() * 1e3;
+    let time = |f: &mut dyn FnMut() -> Result<(), InferError>| -> Result<f64, InferError> {
+        let t = Instant::now();
+        f()?;
+        Ok(t.elapsed().as_secs_f64() * 1e3)
+    };
+    let mut chunk = Vec::with_capacity(iters);
+    for _ in 0..iters {
+        chunk.push(time(&mut || policy.predict_chunk(&obs).map(|_| ()))?);
+    }
+    let n_steps = policy.config.n_action_steps.max(1);
+    policy.set_temporal_ensemble(Some(0.01));
+    let mut ens = Vec::with_capacity(iters);
+    for _ in 0..iters {
+        ens.push(time(&mut || policy.select_action(&obs).map(|_| ()))?);
+    }
+    policy.set_temporal_ensemble(None);
+    policy.set_n_action_steps(n_steps)?;
+    // The queue predicts once every n_action_steps ticks: time enough ticks for `iters` predictions.
+    let mut queue = Vec::with_capacity(iters * n_steps);
+    for _ in 0..iters * n_steps {
+        queue.push(time(&mut || policy.select_action(&obs).map(|_| ()))?);
+    }
+    Ok(BenchReport {
+        chunk: Latency::from(chunk),
+        select_ensemble: Latency::from(ens),
+        select_queue: Latency::from(queue),
+        first_call_ms,
+        peak_rss_mb: peak_rss_mb(),
+        device,
+        threads,
+        iters,
+        config,
+    })
+}

@@ -1,0 +1,200 @@
+//! `act-infer`: run an ACT policy on observations, and measure its latency.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use burn::tensor::Device;
+use clap::{Parser, Subcommand, ValueEnum};
+
+use act_infer::Policy;
+use act_infer::checkpoint::read_config;
+
+#[derive(Parser)]
+#[command(
+    name = "act-infer",
+    version,
+    about = "Run an ACT policy (act-rs or LeRobot checkpoint) and measure its latency"
+)]
+struct Args {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum DeviceArg {
+    Cpu,
+    Wgpu,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Preset {
+    /// LeRobot's ALOHA sim defaults: 14-D state and action, one 480x640 camera, dim 512.
+    Aloha,
+    /// The same at 96x128.
+    Aloha96x128,
+    /// Joint state and environment state, no camera.
+    StateOnly,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Predict action chunks for a batch of observations (LeRobot batch key names, robot units,
+    /// images float [B, 3, H, W] in [0, 1]); writes `action` [B, chunk, A].
+    Predict {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        output: PathBuf,
+        #[arg(long, value_enum, default_value = "cpu")]
+        device: DeviceArg,
+    },
+    /// Latency of one chunk and of select_action (ensembling and queue), first call, peak RSS.
+    Bench {
+        /// A checkpoint directory; otherwise --config or --preset with random weights.
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// A LeRobot ACT config.json, with random weights.
+        #[arg(long, conflicts_with = "checkpoint")]
+        config: Option<PathBuf>,
+        #[arg(long, value_enum, default_value = "aloha")]
+        preset: Preset,
+        #[arg(long, value_enum, default_value = "cpu")]
+        device: DeviceArg,
+        /// CPU threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+        #[arg(long, default_value_t = 20)]
+        iters: usize,
+        #[arg(long)]
+        json: bool,
+        /// Keep the batch norms as separate layers (to measure what folding them buys).
+        #[arg(long)]
+        no_fold: bool,
+    },
+}
+
+fn device(d: DeviceArg) -> Result<Device> {
+    match d {
+        DeviceArg::Cpu => Ok(Device::flex()),
+        DeviceArg::Wgpu => bail!(
+            "this act-infer was built without the `wgpu` feature; the wgpu backend is not wired up yet"
+        ),
+    }
+}
+
+fn preset(
+    p: Preset,
+) -> (
+    act_model::ActConfig,
+    act_infer::checkpoint::CameraShapes,
+    String,
+) {
+    use act_model::{ActConfig, ActFeatures};
+    let cam = |h, w| vec![("observation.images.top".to_string(), [3usize, h, w])];
+    let (env, cams, name) = match p {
+        Preset::Aloha => (None, cam(480, 640), "aloha (1 camera 480x640)"),
+        Preset::Aloha96x128 => (None, cam(96, 128), "aloha (1 camera 96x128)"),
+        Preset::StateOnly => (Some(7), vec![], "state-only (state 14 + env 7)"),
+    };
+    let f = ActFeatures {
+        state_dim: Some(14),
+        env_state_dim: env,
+        cameras: cams.iter().map(|(k, _)| k.clone()).collect(),
+        action_dim: 14,
+    };
+    (ActConfig::new(f), cams, name.to_string())
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Args::parse().command {
+        Command::Predict {
+            checkpoint,
+            input,
+            output,
+            device: d,
+        } => {
+            let policy = Policy::load(&checkpoint, &device(d)?)
+                .with_context(|| format!("loading {}", checkpoint.display()))?;
+            let batch = act_model::weights::read_safetensors_f32(&input)?;
+            let (shape, v) = policy.predict_batch(&batch)?;
+            let named = BTreeMap::from([("action".to_string(), (shape.clone(), v))]);
+            act_model::weights::write_safetensors_f32(&output, &named, None)?;
+            eprintln!("wrote {} (action {shape:?})", output.display());
+        }
+        Command::Bench {
+            checkpoint,
+            config,
+            preset: p,
+            device: d,
+            threads,
+            iters,
+            json,
+            no_fold,
+        } => {
+            let threads = threads
+                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build_global()
+                .context("setting the thread count")?;
+            let dev = device(d)?;
+            let (mut policy, name) = match (checkpoint, config) {
+                (Some(c), _) => (
+                    Policy::load_with(&c, &dev, !no_fold)?,
+                    c.display().to_string(),
+                ),
+                (None, Some(cfg)) => {
+                    let (c, cams) = read_config(&cfg)?;
+                    (
+                        Policy::random(c, cams, &dev, !no_fold)?,
+                        format!("{} (random weights)", cfg.display()),
+                    )
+                }
+                (None, None) => {
+                    let (c, cams, name) = preset(p);
+                    (
+                        Policy::random(c, cams, &dev, !no_fold)?,
+                        format!("{name}, random weights"),
+                    )
+                }
+            };
+            let r = act_infer::bench::run(
+                &mut policy,
+                iters.max(1),
+                "cpu (burn Flex)".into(),
+                threads,
+                name,
+            )?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{}: {} threads, {} iterations",
+                    r.config, r.threads, r.iters
+                );
+                println!("first call        {:8.1} ms", r.first_call_ms);
+                for (n, l) in [
+                    ("chunk", &r.chunk),
+                    ("select (ensemble)", &r.select_ensemble),
+                    ("select (queue)", &r.select_queue),
+                ] {
+                    println!(
+                        "{n:<18}median {:8.2} ms  p90 {:8.2}  p99 {:8.2}  max {:8.2}  -> sustains {:7.1} Hz",
+                        l.median_ms, l.p90_ms, l.p99_ms, l.max_ms, l.hz
+                    );
+                }
+                println!("peak RSS          {:8.0} MB", r.peak_rss_mb);
+            }
+        }
+    }
+    Ok(())
+}

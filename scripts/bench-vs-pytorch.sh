@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# act-infer bench beside PyTorch LeRobot on the same machine, in the same run, same preset and
+# threads; prints both and the ratios (act-rs / PyTorch; below 1 means act-rs is faster).
+#   LEROBOT_PY=/tmp/lerobot-venv/bin/python bash scripts/bench-vs-pytorch.sh state-only 2 30
+set -euo pipefail
+cd "$(dirname "$0")/.."
+preset=${1:-state-only}; threads=${2:-2}; iters=${3:-20}
+py=${LEROBOT_PY:-/tmp/lerobot-venv/bin/python}
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/act-rs/target}"
+cargo build -q -p act-infer --bin act-infer
+rs=$("$CARGO_TARGET_DIR/debug/act-infer" bench --preset "$preset" --threads "$threads" --iters "$iters" --json 2>/dev/null)
+pt=$(HF_HUB_OFFLINE=1 "$py" tests/interop/bench_lerobot_policy.py --preset "$preset" --threads "$threads" --iters "$iters" 2>/dev/null | tail -1)
+python3 - "$rs" "$pt" <<'PY'
+import json, sys
+rs, pt = json.loads(sys.argv[1]), json.loads(sys.argv[2])
+print(f"preset {rs['config']}, {rs['threads']} threads")
+print(f"{'':22}{'act-rs':>12}{'PyTorch':>12}{'ratio':>8}")
+for k in ["chunk", "select_ensemble", "select_queue"]:
+    a, b = rs[k]["median_ms"], pt[k]["median_ms"]
+    print(f"{k + ' median ms':22}{a:12.2f}{b:12.2f}{(a / b if b else float('nan')):8.2f}")
+a, b = rs["chunk"]["p99_ms"], pt["chunk"]["p99_ms"]
+print(f"{'chunk p99 ms':22}{a:12.2f}{b:12.2f}{a / b:8.2f}")
+print(f"{'first call ms':22}{rs['first_call_ms']:12.1f}{pt['first_call_ms']:12.1f}{rs['first_call_ms'] / pt['first_call_ms']:8.2f}")
+print(f"{'peak RSS MB':22}{rs['peak_rss_mb']:12.0f}{pt['peak_rss_mb']:12.0f}{rs['peak_rss_mb'] / pt['peak_rss_mb']:8.2f}")
+PY
