@@ -62,6 +62,33 @@ pub fn read_stats(path: &Path) -> Result<BTreeMap<String, Vec<f32>>, InferError>
     Ok(named.into_iter().map(|(k, (_, v))| (k, v)).collect())
 }
 
+/// `<key>.<stat>` with `dim` values, or an error naming the file, the statistic and the mode.
+fn stat<'a>(
+    stats: &'a BTreeMap<String, Vec<f32>>,
+    key: &str,
+    name: &str,
+    mode: Mode,
+    dim: usize,
+    path: &Path,
+) -> Result<&'a Vec<f32>, InferError> {
+    let v = stats.get(&format!("{key}.{name}")).ok_or_else(|| {
+        ckpt_err(
+            path,
+            format!("missing statistic `{key}.{name}` ({mode:?} normalization needs it)"),
+        )
+    })?;
+    if v.len() != dim {
+        return Err(ckpt_err(
+            path,
+            format!(
+                "`{key}.{name}` has {} values, the feature needs {dim}",
+                v.len()
+            ),
+        ));
+    }
+    Ok(v)
+}
+
 /// The forward (normalize) transform of `key`, from its stats.
 pub fn normalizer(
     stats: &BTreeMap<String, Vec<f32>>,
@@ -71,24 +98,7 @@ pub fn normalizer(
     dim: usize,
     path: &Path,
 ) -> Result<Affine, InferError> {
-    let get = |stat: &str| -> Result<&Vec<f32>, InferError> {
-        let v = stats.get(&format!("{key}.{stat}")).ok_or_else(|| {
-            ckpt_err(
-                path,
-                format!("missing statistic `{key}.{stat}` ({mode:?} normalization needs it)"),
-            )
-        })?;
-        if v.len() != dim {
-            return Err(ckpt_err(
-                path,
-                format!(
-                    "`{key}.{stat}` has {} values, the feature needs {dim}",
-                    v.len()
-                ),
-            ));
-        }
-        Ok(v)
-    };
+    let get = |name: &str| stat(stats, key, name, mode, dim, path);
     Ok(match mode {
         Mode::Identity => Affine {
             scale: vec![1.0; dim],
@@ -124,12 +134,7 @@ pub fn unnormalizer(
     dim: usize,
     path: &Path,
 ) -> Result<Affine, InferError> {
-    let get = |stat: &str| -> Result<&Vec<f32>, InferError> {
-        stats
-            .get(&format!("{key}.{stat}"))
-            .filter(|v| v.len() == dim)
-            .ok_or_else(|| ckpt_err(path, format!("missing statistic `{key}.{stat}` of {dim} values ({mode:?} unnormalization needs it)")))
-    };
+    let get = |name: &str| stat(stats, key, name, mode, dim, path);
     Ok(match mode {
         Mode::Identity => Affine {
             scale: vec![1.0; dim],

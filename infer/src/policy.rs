@@ -59,18 +59,7 @@ impl Policy {
         if fold_batch_norm {
             model.fold_batch_norm();
         }
-        let ensembler = config
-            .temporal_ensemble_coeff
-            .map(|c| TemporalEnsembler::new(c, config.chunk_size));
-        Ok(Self {
-            model,
-            config,
-            cameras,
-            norm,
-            device: device.clone(),
-            queue: VecDeque::new(),
-            ensembler,
-        })
+        Ok(Self::assemble(model, config, cameras, norm, device))
     }
 
     /// Switches to temporal ensembling with `coeff` (which executes one step per prediction, so
@@ -333,10 +322,20 @@ impl Policy {
             inputs,
             action: identity(f.action_dim),
         };
+        Ok(Self::assemble(model, config, cameras, norm, device))
+    }
+
+    fn assemble(
+        model: Act,
+        config: ActConfig,
+        cameras: CameraShapes,
+        norm: Normalization,
+        device: &Device,
+    ) -> Self {
         let ensembler = config
             .temporal_ensemble_coeff
             .map(|c| TemporalEnsembler::new(c, config.chunk_size));
-        Ok(Self {
+        Self {
             model,
             config,
             cameras,
@@ -344,7 +343,7 @@ impl Policy {
             device: device.clone(),
             queue: VecDeque::new(),
             ensembler,
-        })
+        }
     }
 
     pub fn cameras(&self) -> &CameraShapes {
