@@ -151,7 +151,7 @@ impl ActConfig {
         if self.temporal_ensemble_coeff.is_some() && self.n_action_steps > 1 {
             return bad("temporal ensembling needs n_action_steps = 1".into());
         }
-        if self.dim_model % self.n_heads != 0 {
+        if !self.dim_model.is_multiple_of(self.n_heads) {
             return bad(format!(
                 "dim_model {} is not divisible by n_heads {}",
                 self.dim_model, self.n_heads

@@ -3,7 +3,9 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use anyhow::{Context, Result, bail};
+#[cfg(not(feature = "wgpu"))]
+use anyhow::bail;
+use anyhow::{Context, Result};
 use burn::tensor::Device;
 use clap::{Parser, Subcommand, ValueEnum};
 
@@ -79,8 +81,11 @@ enum Command {
 fn device(d: DeviceArg) -> Result<Device> {
     match d {
         DeviceArg::Cpu => Ok(Device::flex()),
+        #[cfg(feature = "wgpu")]
+        DeviceArg::Wgpu => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
+        #[cfg(not(feature = "wgpu"))]
         DeviceArg::Wgpu => bail!(
-            "this act-infer was built without the `wgpu` feature; the wgpu backend is not wired up yet"
+            "this act-infer was built without the `wgpu` feature: cargo build -p act-infer --features wgpu"
         ),
     }
 }
@@ -170,7 +175,10 @@ fn main() -> Result<()> {
             let r = act_infer::bench::run(
                 &mut policy,
                 iters.max(1),
-                "cpu (burn Flex)".into(),
+                match d {
+                    DeviceArg::Cpu => "cpu (burn Flex)".into(),
+                    DeviceArg::Wgpu => "wgpu".into(),
+                },
                 threads,
                 name,
             )?;
