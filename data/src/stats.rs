@@ -126,11 +126,7 @@ impl FeatureStats {
             }
         }
         let count = match v.get("count") {
-            Some(c) => {
-                let (_, f) = get("count")?;
-                let _ = c;
-                f.first().copied().unwrap_or(0.0) as u64
-            }
+            Some(_) => get("count")?.1.first().copied().unwrap_or(0.0) as u64,
             None => 0,
         };
         Ok(Self {

@@ -3,7 +3,6 @@
 
 use std::fs::File;
 use std::path::Path;
-use std::sync::Arc;
 
 use arrow::array::{
     Array, ArrayRef, AsArray, BinaryArray, BooleanArray, FixedSizeListArray, LargeBinaryArray,
@@ -325,5 +324,3 @@ pub fn write_parquet(path: &Path, batch: &RecordBatch) -> Result<()> {
         .map_err(|e| DataError::io(path, e.error))?;
     Ok(())
 }
-
-pub type SchemaRef = Arc<arrow::datatypes::Schema>;

@@ -39,6 +39,13 @@ pub struct Affine {
 }
 
 impl Affine {
+    pub fn identity(dim: usize) -> Self {
+        Self {
+            scale: vec![1.0; dim],
+            shift: vec![0.0; dim],
+        }
+    }
+
     pub fn apply(&self, x: &mut [f32]) {
         let n = self.scale.len();
         for (i, v) in x.iter_mut().enumerate() {
@@ -89,6 +96,14 @@ fn stat<'a>(
     Ok(v)
 }
 
+/// `max - min`, with a zero range replaced by eps as LeRobot does.
+fn min_max_range(lo: &[f32], hi: &[f32], eps: f32) -> Vec<f32> {
+    lo.iter()
+        .zip(hi)
+        .map(|(l, h)| if h - l == 0.0 { eps } else { h - l })
+        .collect()
+}
+
 /// The forward (normalize) transform of `key`, from its stats.
 pub fn normalizer(
     stats: &BTreeMap<String, Vec<f32>>,
@@ -100,10 +115,7 @@ pub fn normalizer(
 ) -> Result<Affine, InferError> {
     let get = |name: &str| stat(stats, key, name, mode, dim, path);
     Ok(match mode {
-        Mode::Identity => Affine {
-            scale: vec![1.0; dim],
-            shift: vec![0.0; dim],
-        },
+        Mode::Identity => Affine::identity(dim),
         Mode::MeanStd => {
             let (mean, std) = (get("mean")?, get("std")?);
             let scale: Vec<f32> = std.iter().map(|s| 1.0 / (s + eps)).collect();
@@ -112,11 +124,7 @@ pub fn normalizer(
         }
         Mode::MinMax => {
             let (lo, hi) = (get("min")?, get("max")?);
-            let range: Vec<f32> = lo
-                .iter()
-                .zip(hi)
-                .map(|(l, h)| if h - l == 0.0 { eps } else { h - l })
-                .collect();
+            let range = min_max_range(lo, hi, eps);
             let scale: Vec<f32> = range.iter().map(|r| 2.0 / r).collect();
             let shift = lo.iter().zip(&scale).map(|(l, s)| -l * s - 1.0).collect();
             Affine { scale, shift }
@@ -136,21 +144,14 @@ pub fn unnormalizer(
 ) -> Result<Affine, InferError> {
     let get = |name: &str| stat(stats, key, name, mode, dim, path);
     Ok(match mode {
-        Mode::Identity => Affine {
-            scale: vec![1.0; dim],
-            shift: vec![0.0; dim],
-        },
+        Mode::Identity => Affine::identity(dim),
         Mode::MeanStd => Affine {
             scale: get("std")?.clone(),
             shift: get("mean")?.clone(),
         },
         Mode::MinMax => {
             let (lo, hi) = (get("min")?, get("max")?);
-            let range: Vec<f32> = lo
-                .iter()
-                .zip(hi)
-                .map(|(l, h)| if h - l == 0.0 { eps } else { h - l })
-                .collect();
+            let range = min_max_range(lo, hi, eps);
             Affine {
                 scale: range.iter().map(|r| r / 2.0).collect(),
                 shift: lo.iter().zip(&range).map(|(l, r)| l + r / 2.0).collect(),

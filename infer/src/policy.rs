@@ -7,11 +7,11 @@ use std::path::Path;
 use act_model::{Act, ActConfig, ActInput};
 use burn::tensor::{Device, Tensor, TensorData};
 
+use crate::InferError;
 use crate::checkpoint::{
     CameraShapes, ENV_STATE, Normalization, STATE, read_config, read_normalization,
 };
 use crate::ensemble::TemporalEnsembler;
-use crate::{InferError, ckpt_err};
 
 /// A camera frame as it comes off the camera: packed RGB24, row-major HxWx3.
 #[derive(Debug, Clone, PartialEq)]
@@ -115,17 +115,23 @@ impl Policy {
 
     /// The whole chunk predicted from `obs`, unnormalized: `chunk_size` actions.
     pub fn predict_chunk(&self, obs: &Observation) -> Result<Vec<Vec<f32>>, InferError> {
-        let input = self.input(std::slice::from_ref(obs))?;
-        let a = self.model.forward(&input, false, None)?.actions;
+        let (_, v) = self.run(&self.input(std::slice::from_ref(obs))?)?;
+        Ok(v.chunks(self.config.features.action_dim)
+            .map(<[f32]>::to_vec)
+            .collect())
+    }
+
+    /// The model on a normalized input: unnormalized actions `[B, chunk, A]`, flat.
+    fn run(&self, input: &ActInput) -> Result<(Vec<usize>, Vec<f32>), InferError> {
+        let a = self.model.forward(input, false, None)?.actions;
+        let shape = a.dims().to_vec();
         let mut v = a
             .into_data()
             .convert::<f32>()
             .try_into_vec::<f32>()
             .map_err(|e| InferError::Observation(format!("{e:?}")))?;
         self.norm.action.apply(&mut v);
-        Ok(v.chunks(self.config.features.action_dim)
-            .map(<[f32]>::to_vec)
-            .collect())
+        Ok((shape, v))
     }
 
     fn vector(
@@ -280,16 +286,7 @@ impl Policy {
         &self,
         batch: &BTreeMap<String, (Vec<usize>, Vec<f32>)>,
     ) -> Result<(Vec<usize>, Vec<f32>), InferError> {
-        let input = self.input_from_batch(batch)?;
-        let a = self.model.forward(&input, false, None)?.actions;
-        let shape = a.dims().to_vec();
-        let mut v = a
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .map_err(|e| InferError::Observation(format!("{e:?}")))?;
-        self.norm.action.apply(&mut v);
-        Ok((shape, v))
+        self.run(&self.input_from_batch(batch)?)
     }
 
     /// A policy with random weights and identity normalization, for benchmarks.
@@ -304,10 +301,7 @@ impl Policy {
             model.fold_batch_norm();
         }
         let f = &config.features;
-        let identity = |d: usize| crate::normalize::Affine {
-            scale: vec![1.0; d],
-            shift: vec![0.0; d],
-        };
+        let identity = crate::normalize::Affine::identity;
         let mut inputs = BTreeMap::new();
         if let Some(d) = f.state_dim {
             inputs.insert(STATE.to_string(), identity(d));
@@ -377,22 +371,4 @@ fn push_chw(img: &Image, size: (usize, usize), out: &mut Vec<f32>) {
             out[base + c * plane + p] = px[c] as f32 / 255.0;
         }
     }
-}
-
-/// Errors from a directory that is not a checkpoint, for callers that probe.
-pub fn require_checkpoint(dir: &Path) -> Result<(), InferError> {
-    for f in [
-        "config.json",
-        "model.safetensors",
-        "policy_preprocessor.json",
-        "policy_postprocessor.json",
-    ] {
-        if !dir.join(f).exists() {
-            return Err(ckpt_err(
-                &dir.join(f),
-                "missing: not a LeRobot/act-rs checkpoint directory",
-            ));
-        }
-    }
-    Ok(())
 }
