@@ -179,6 +179,10 @@ impl FrameSource for FrameCache {
         Ok(self.store(key)?.size)
     }
 
+    fn provides(&self, key: &str) -> bool {
+        self.stores.contains_key(key)
+    }
+
     fn frame(&self, key: &str, index: usize) -> Result<Cow<'_, [u8]>> {
         let s = self.store(key)?;
         let n = s.size.0 * s.size.1 * 3;

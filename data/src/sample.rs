@@ -43,6 +43,25 @@ pub trait FrameSource: Sync {
     /// (height, width) of the frames this source returns for `key`.
     fn frame_size(&self, key: &str) -> Result<(usize, usize)>;
     fn frame(&self, key: &str, index: usize) -> Result<Cow<'_, [u8]>>;
+    /// Whether this source has frames of camera `key`; samples hold only the cameras it has.
+    fn provides(&self, _key: &str) -> bool {
+        true
+    }
+}
+
+/// No camera at all: samples of a state-only policy from a dataset that has cameras.
+pub struct NoFrames;
+
+impl FrameSource for NoFrames {
+    fn frame_size(&self, key: &str) -> Result<(usize, usize)> {
+        Err(DataError::Invalid(format!("no frames are read for `{key}`")))
+    }
+    fn frame(&self, key: &str, _index: usize) -> Result<Cow<'_, [u8]>> {
+        Err(DataError::Invalid(format!("no frames are read for `{key}`")))
+    }
+    fn provides(&self, _key: &str) -> bool {
+        false
+    }
 }
 
 /// (camera, first global index of the episode, its decoded frames).
@@ -173,7 +192,7 @@ pub fn build_sample(
             }
         }
     }
-    for key in ds.camera_keys() {
+    for key in ds.camera_keys().into_iter().filter(|k| frames.provides(k)) {
         let (h, w) = frames.frame_size(&key)?;
         let idx = obs_query
             .as_ref()

@@ -1,0 +1,157 @@
+//! act-train: trains an ACT policy from a TOML recipe, resumes a run, exports a checkpoint.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use act_train::checkpoint;
+use act_train::trainer::RunOptions;
+use act_train::{TrainConfig, train};
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand, ValueEnum};
+
+#[derive(Parser)]
+#[command(
+    name = "act-train",
+    version,
+    about = "Train an ACT policy on a LeRobot dataset (LeRobot's recipe: AdamW, backbone lr, global grad-norm clip).",
+    long_about = "Train an ACT policy on a LeRobot dataset.\n\n\
+        A run writes OUTPUT/metrics.jsonl, OUTPUT/loss.png and OUTPUT/checkpoints/<step>/ (LeRobot's \
+        layout plus training_state/; checkpoints/last points at the newest). Ctrl-C saves a checkpoint \
+        and exits; --resume continues exactly where a run stopped.\n\n\
+        Examples:\n  act-train --config configs/aloha_sim_state.toml\n  \
+        act-train --config configs/aloha.toml --set training.steps=2000 --set output.dir=outputs/try\n  \
+        act-train --resume outputs/try --set training.steps=4000\n  \
+        act-train export outputs/try/checkpoints/last --format lerobot exported/",
+    args_conflicts_with_subcommands = true
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+#[derive(clap::Args)]
+struct RunArgs {
+    /// The run's TOML file (sections [dataset], [policy], [training], [device], [output]).
+    #[arg(long, required_unless_present = "resume")]
+    config: Option<PathBuf>,
+    /// Override one key, e.g. --set training.steps=500 (repeatable; the value in TOML syntax).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    overrides: Vec<String>,
+    /// Continue a run: a checkpoint directory, or a run directory (its checkpoints/last). The
+    /// checkpoint's train_config.toml is used, with --set applied (e.g. more training.steps).
+    #[arg(long, value_name = "DIR")]
+    resume: Option<PathBuf>,
+    /// Print the final summary as one JSON line.
+    #[arg(long)]
+    json: bool,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Write the files LeRobot's ACTPolicy.from_pretrained (and make_pre_post_processors) loads.
+    Export {
+        /// A checkpoint directory (or a run directory: its checkpoints/last).
+        checkpoint: PathBuf,
+        #[arg(long, value_enum, default_value = "lerobot")]
+        format: Format,
+        /// The directory to create.
+        out: PathBuf,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Format {
+    Lerobot,
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        Some(Command::Export {
+            checkpoint: ckpt,
+            format: Format::Lerobot,
+            out,
+        }) => {
+            let dir = checkpoint::resolve(&ckpt)?;
+            checkpoint::export_lerobot(&dir, &out)?;
+            println!("exported {} -> {}", dir.display(), out.display());
+            Ok(())
+        }
+        None => run(cli.run),
+    }
+}
+
+fn run(a: RunArgs) -> Result<()> {
+    let cfg = match (&a.resume, &a.config) {
+        (Some(r), None) => {
+            let dir = checkpoint::resolve(r)?;
+            TrainConfig::load(&dir.join("train_config.toml"), &a.overrides)?
+        }
+        (None, Some(c)) => TrainConfig::load(c, &a.overrides)?,
+        (Some(_), Some(_)) => bail!(
+            "--resume uses the checkpoint's own train_config.toml; change keys with --set instead of --config"
+        ),
+        (None, None) => bail!("give --config FILE or --resume DIR"),
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        ctrlc::set_handler(move || {
+            if stop.swap(true, Ordering::SeqCst) {
+                // A second Ctrl-C: the user insists.
+                std::process::exit(130);
+            }
+            eprintln!("\ninterrupt: saving a checkpoint after this step (Ctrl-C again to abort)");
+        })
+        .context("installing the Ctrl-C handler")?;
+    }
+    let out = train(
+        &cfg,
+        &RunOptions {
+            resume: a.resume.clone(),
+            stop: Some(stop),
+            progress: !a.quiet,
+        },
+    )?;
+    if a.json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "run_dir": out.run_dir,
+                "checkpoint": out.last_checkpoint,
+                "steps": out.steps_done,
+                "last_loss": out.last_loss,
+                "interrupted": out.interrupted,
+            })
+        );
+    } else {
+        println!(
+            "{} at step {}: last loss {:.4}; checkpoint {}",
+            if out.interrupted { "interrupted" } else { "done" },
+            out.steps_done,
+            out.last_loss,
+            out.last_checkpoint.display()
+        );
+    }
+    if out.interrupted {
+        eprintln!(
+            "resume with: act-train --resume {}",
+            out.run_dir.display()
+        );
+        std::process::exit(130);
+    }
+    Ok(())
+}
