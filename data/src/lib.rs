@@ -28,6 +28,7 @@ pub mod progress;
 pub mod repair;
 pub mod sample;
 pub mod stats;
+pub mod synthetic;
 pub mod table;
 pub mod validate;
 pub mod video;

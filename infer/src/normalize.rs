@@ -53,10 +53,11 @@ impl Affine {
         }
     }
 
-    /// Channel-wise over a CHW image.
+    /// Channel-wise over CHW images (one, or a batch of them back to back).
     pub fn apply_chw(&self, x: &mut [f32], plane: usize) {
+        let n = self.scale.len();
         for (c, chunk) in x.chunks_mut(plane).enumerate() {
-            let (s, b) = (self.scale[c], self.shift[c]);
+            let (s, b) = (self.scale[c % n], self.shift[c % n]);
             chunk.iter_mut().for_each(|v| *v = *v * s + b);
         }
     }
@@ -158,4 +159,21 @@ pub fn unnormalizer(
             }
         }
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn apply_chw_covers_a_batch_of_images() {
+        let a = Affine {
+            scale: vec![1.0, 2.0, 3.0],
+            shift: vec![0.0; 3],
+        };
+        // Two 1x2 RGB images back to back, planes of 2.
+        let mut x = vec![1.0; 12];
+        a.apply_chw(&mut x, 2);
+        assert_eq!(x, [1., 1., 2., 2., 3., 3., 1., 1., 2., 2., 3., 3.]);
+    }
 }

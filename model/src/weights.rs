@@ -198,12 +198,20 @@ fn put<const D: usize>(out: &mut Named, name: String, t: Tensor<D>) {
     out.insert(name, (shape, data));
 }
 
+/// A loaded tensor in row-major memory. The transposed and narrowed views loading makes would
+/// otherwise stay views through training, and a matmul on a view sums in another order than on the
+/// same values laid out contiguously: a resumed run would drift from the uninterrupted one by an ulp.
+fn contiguous<const D: usize>(t: Tensor<D>) -> Tensor<D> {
+    let device = t.device();
+    Tensor::from_data(t.into_data(), &device)
+}
+
 fn param<const D: usize>(t: Tensor<D>) -> Param<Tensor<D>> {
-    Param::from_tensor(t)
+    Param::from_tensor(contiguous(t))
 }
 
 fn buffer<const D: usize>(t: Tensor<D>) -> Param<Tensor<D>> {
-    Param::from_tensor(t).set_require_grad(false)
+    Param::from_tensor(contiguous(t)).set_require_grad(false)
 }
 
 /// A module whose parameters have LeRobot names under a prefix.
