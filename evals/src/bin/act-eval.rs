@@ -1,0 +1,275 @@
+//! act-eval: records scripted ALOHA demonstrations and evaluates policies in MuJoCo.
+
+use std::path::PathBuf;
+
+use act_eval::record::{RecordConfig, record};
+use act_eval::rollout::{RolloutConfig, rollout};
+use act_eval::sim::{Quality, Sim, SimConfig, Task};
+use act_infer::Policy;
+use anyhow::{Context, Result, bail};
+use burn::tensor::Device;
+use clap::{Parser, Subcommand, ValueEnum};
+
+#[derive(Parser)]
+#[command(
+    name = "act-eval",
+    version,
+    about = "MuJoCo ALOHA (gym-aloha) from Rust: scripted demonstrations into LeRobot datasets, policy rollouts.",
+    long_about = "MuJoCo ALOHA (gym-aloha 0.1.5) in a Python subprocess, driven from Rust.\n\n\
+        The simulator lives in evals/sim/.venv (bash evals/setup-sim.sh), or wherever ACT_SIM_PYTHON \
+        points. Rendering is headless (MUJOCO_GL=egl).\n\n\
+        Examples:\n  act-eval record --task transfer_cube --episodes 50 --seed 0 --out data/transfer_cube\n  \
+        act-eval record --task insertion --episodes 50 --cameras top --size 96x128 --out data/insertion_96x128\n  \
+        act-eval rollout --checkpoint outputs/run/checkpoints/last --task transfer_cube --episodes 50 --seed 1000 --videos 3"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum TaskArg {
+    #[value(name = "transfer_cube")]
+    TransferCube,
+    Insertion,
+}
+
+impl From<TaskArg> for Task {
+    fn from(t: TaskArg) -> Self {
+        match t {
+            TaskArg::TransferCube => Task::TransferCube,
+            TaskArg::Insertion => Task::Insertion,
+        }
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum QualityArg {
+    /// gym-aloha's settings.
+    Stock,
+    /// 1024 shadow maps, no multisampling (about 3x cheaper, mean pixel difference 0.5).
+    Fast,
+    /// No shadows, no multisampling.
+    Fastest,
+}
+
+impl From<QualityArg> for Quality {
+    fn from(q: QualityArg) -> Self {
+        match q {
+            QualityArg::Stock => Quality::Stock,
+            QualityArg::Fast => Quality::Fast,
+            QualityArg::Fastest => Quality::Fastest,
+        }
+    }
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum DeviceArg {
+    Cpu,
+    Wgpu,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Scripted demonstrations (end-effector waypoints, replayed as joint actions) into a LeRobot v3.0 dataset.
+    Record {
+        #[arg(long, value_enum)]
+        task: TaskArg,
+        /// Successful episodes to keep.
+        #[arg(long, default_value_t = 50)]
+        episodes: usize,
+        /// First seed; attempt k uses seed + k.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// The dataset directory to create.
+        #[arg(long)]
+        out: PathBuf,
+        /// Cameras to record (comma-separated: top, angle, front_close, left_wrist, right_wrist); none by default.
+        #[arg(long, value_delimiter = ',')]
+        cameras: Vec<String>,
+        /// Camera size HxW.
+        #[arg(long, default_value = "480x640", value_parser = parse_size)]
+        size: (usize, usize),
+        #[arg(long, value_enum, default_value = "stock")]
+        quality: QualityArg,
+        /// Keep failed demonstrations too.
+        #[arg(long)]
+        keep_failed: bool,
+        /// Give up after this many attempts (default: twice --episodes).
+        #[arg(long)]
+        max_attempts: Option<usize>,
+        /// The last line printed is {"attempted", "succeeded", "kept", "dataset"}.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Runs a policy for seeded episodes and reports success and stage rates.
+    Rollout {
+        /// A checkpoint directory (act-train's, or LeRobot's save_pretrained layout).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long, value_enum)]
+        task: TaskArg,
+        #[arg(long, default_value_t = 50)]
+        episodes: usize,
+        #[arg(long, default_value_t = 1000)]
+        seed: u64,
+        /// Temporal ensembling coefficient (e.g. 0.01); the action queue when absent.
+        #[arg(long)]
+        ensemble: Option<f64>,
+        /// Videos of the first K episodes.
+        #[arg(long, default_value_t = 0)]
+        videos: usize,
+        #[arg(long, default_value = "240x320", value_parser = parse_size)]
+        video_size: (usize, usize),
+        #[arg(long, default_value_t = 400)]
+        max_steps: usize,
+        #[arg(long, value_enum, default_value = "stock")]
+        quality: QualityArg,
+        /// Report folder: eval.json, summary.png, videos/.
+        #[arg(long, default_value = "out/eval")]
+        out: PathBuf,
+        #[arg(long, value_enum, default_value = "cpu")]
+        device: DeviceArg,
+        /// The last line printed is {"success_rate", "stage_rates", "mean_return", "episodes"}.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (h, w) = s
+        .split_once('x')
+        .ok_or_else(|| format!("`{s}`: expected HxW, e.g. 480x640"))?;
+    let p = |v: &str| {
+        v.parse::<usize>()
+            .ok()
+            .filter(|x| *x > 0)
+            .ok_or_else(|| format!("`{s}`: expected HxW with positive integers"))
+    };
+    Ok((p(h)?, p(w)?))
+}
+
+fn device(d: DeviceArg) -> Result<Device> {
+    match d {
+        DeviceArg::Cpu => Ok(Device::flex()),
+        #[cfg(feature = "wgpu")]
+        DeviceArg::Wgpu => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
+        #[cfg(not(feature = "wgpu"))]
+        DeviceArg::Wgpu => bail!("this act-eval was built without the `wgpu` feature"),
+    }
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Record {
+            task,
+            episodes,
+            seed,
+            out,
+            cameras,
+            size,
+            quality,
+            keep_failed,
+            max_attempts,
+            json,
+        } => {
+            if episodes == 0 {
+                bail!("--episodes must be at least 1");
+            }
+            let cfg = RecordConfig {
+                task: task.into(),
+                episodes,
+                seed,
+                max_attempts: max_attempts.unwrap_or(2 * episodes),
+                keep_failed,
+                cameras,
+                size,
+                quality: quality.into(),
+                out,
+            };
+            let mut sim = Sim::start(SimConfig::discover()?)?;
+            let bar = act_data::progress::bar(episodes as u64, "episodes", "recording");
+            let r = record(&mut sim, &cfg, Some(&bar)).context("recording demonstrations")?;
+            bar.finish_and_clear();
+            sim.close()?;
+            println!(
+                "{}: {} of {} scripted demonstrations succeeded ({} failed), {} kept in {}",
+                cfg.task.name(),
+                r.succeeded,
+                r.attempted,
+                r.attempted - r.succeeded,
+                r.kept,
+                r.dataset.display()
+            );
+            if json {
+                println!(
+                    "{}",
+                    serde_json::json!({"attempted": r.attempted, "succeeded": r.succeeded, "kept": r.kept, "dataset": r.dataset})
+                );
+            }
+            Ok(())
+        }
+        Command::Rollout {
+            checkpoint,
+            task,
+            episodes,
+            seed,
+            ensemble,
+            videos,
+            video_size,
+            max_steps,
+            quality,
+            out,
+            device: d,
+            json,
+        } => {
+            let mut policy = Policy::load(&checkpoint, &device(d)?)
+                .with_context(|| format!("loading {}", checkpoint.display()))?;
+            let cfg = RolloutConfig {
+                task: task.into(),
+                episodes,
+                seed,
+                ensemble,
+                max_steps,
+                videos,
+                video_camera: "top".into(),
+                video_size,
+                quality: quality.into(),
+                out,
+            };
+            let mut sim = Sim::start(SimConfig::discover()?)?;
+            let bar = act_data::progress::bar(episodes as u64, "episodes", "evaluating");
+            let r = rollout(&mut sim, &mut policy, &cfg, Some(&bar))?;
+            bar.finish_and_clear();
+            sim.close()?;
+            println!(
+                "{}: success {:.1}% over {} episodes (stages {:?}), mean return {:.1}; {}",
+                cfg.task.name(),
+                r.success_rate * 100.0,
+                r.episodes.len(),
+                r.stage_rates,
+                r.mean_return,
+                cfg.out.join("eval.json").display()
+            );
+            if json {
+                println!(
+                    "{}",
+                    serde_json::json!({
+                        "success_rate": r.success_rate,
+                        "stage_rates": r.stage_rates,
+                        "mean_return": r.mean_return,
+                        "episodes": r.episodes,
+                    })
+                );
+            }
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,273 @@
+//! Policy rollouts in the simulator: seeded episodes through act-infer's runtime (the action queue,
+//! or temporal ensembling), success = maximum reward 4 (gym-aloha ends the episode there), the rate
+//! of reaching each reward stage, returns, videos of the first episodes and a summary PNG.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use act_data::video::{Codec, encode_frames};
+use act_infer::policy::Image as PolicyImage;
+use act_infer::{Observation, Policy};
+use plotters::prelude::*;
+use serde::Serialize;
+
+use crate::EvalError;
+use crate::sim::{Mode, Obs, Quality, Reset, Sim, Task};
+
+#[derive(Debug, Clone)]
+pub struct RolloutConfig {
+    pub task: Task,
+    pub episodes: usize,
+    /// Episode k uses seed + k.
+    pub seed: u64,
+    /// Temporal ensembling coefficient (one step per prediction); the action queue when None.
+    pub ensemble: Option<f64>,
+    /// Steps per episode (LeRobot's ALOHA evaluation runs 400).
+    pub max_steps: usize,
+    /// Videos of the first `videos` episodes, from `video_camera` at `video_size`.
+    pub videos: usize,
+    pub video_camera: String,
+    pub video_size: (usize, usize),
+    pub quality: Quality,
+    pub out: PathBuf,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeResult {
+    pub seed: u64,
+    pub max_reward: f64,
+    #[serde(rename = "return")]
+    pub ret: f64,
+    pub success: bool,
+    pub steps: usize,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RolloutReport {
+    pub success_rate: f64,
+    /// The share of episodes whose maximum reward reached 1, 2, 3, 4.
+    pub stage_rates: [f64; 4],
+    pub mean_return: f64,
+    pub episodes: Vec<EpisodeResult>,
+    pub task: Task,
+    pub ensemble: Option<f64>,
+    /// Median time of one `select_action` call, ms.
+    pub policy_step_median_ms: f64,
+    pub videos: Vec<PathBuf>,
+}
+
+fn observation(policy: &Policy, o: &Obs) -> Observation {
+    let mut images = BTreeMap::new();
+    for (key, _) in policy.cameras() {
+        let cam = key.strip_prefix("observation.images.").unwrap_or(key);
+        if let Some(img) = o.images.get(cam) {
+            images.insert(
+                key.clone(),
+                PolicyImage {
+                    height: img.height,
+                    width: img.width,
+                    rgb: img.rgb.clone(),
+                },
+            );
+        }
+    }
+    Observation {
+        state: Some(o.qpos.iter().map(|&x| x as f32).collect()),
+        env_state: Some(o.env_state.iter().map(|&x| x as f32).collect()),
+        images,
+    }
+}
+
+/// The simulator cameras a policy reads, and the one size they share.
+fn policy_cameras(policy: &Policy) -> Result<(Vec<String>, (usize, usize)), EvalError> {
+    let cams = policy.cameras();
+    let mut names = Vec::new();
+    let mut size = None;
+    for (key, [_, h, w]) in cams {
+        let cam = key.strip_prefix("observation.images.").ok_or_else(|| {
+            EvalError::Invalid(format!(
+                "camera `{key}` is not an observation.images.<cam> key"
+            ))
+        })?;
+        names.push(cam.to_string());
+        if *size.get_or_insert((*h, *w)) != (*h, *w) {
+            return Err(EvalError::Invalid(
+                "the policy's cameras have different sizes; the simulator renders one size a request".into(),
+            ));
+        }
+    }
+    Ok((names, size.unwrap_or((480, 640))))
+}
+
+pub fn rollout(
+    sim: &mut Sim,
+    policy: &mut Policy,
+    cfg: &RolloutConfig,
+    progress: Option<&indicatif::ProgressBar>,
+) -> Result<RolloutReport, EvalError> {
+    policy.set_temporal_ensemble(cfg.ensemble);
+    let (cameras, size) = policy_cameras(policy)?;
+    let dim = cfg.task.env_state_dim();
+    if let Some(d) = policy.config.features.env_state_dim.filter(|d| *d != dim) {
+        return Err(EvalError::Invalid(format!(
+            "the policy reads a {d}-D environment state; {} gives {dim}",
+            cfg.task.name()
+        )));
+    }
+    std::fs::create_dir_all(&cfg.out).map_err(|e| EvalError::io(&cfg.out, e))?;
+    let mut results = Vec::new();
+    let mut step_ms = Vec::new();
+    let mut videos = Vec::new();
+    for k in 0..cfg.episodes {
+        let seed = cfg.seed + k as u64;
+        let record_video = k < cfg.videos;
+        let mut obs = sim.reset(&Reset {
+            task: cfg.task,
+            seed,
+            mode: Mode::Joint,
+            cameras: cameras.clone(),
+            size,
+            quality: cfg.quality,
+        })?;
+        policy.reset();
+        let mut frames = Vec::new();
+        let video_cam = vec![cfg.video_camera.clone()];
+        let grab = |sim: &mut Sim, frames: &mut Vec<u8>| -> Result<(), EvalError> {
+            let imgs = sim.render(&video_cam, cfg.video_size)?;
+            if let Some(i) = imgs.get(&cfg.video_camera) {
+                frames.extend_from_slice(&i.rgb);
+            }
+            Ok(())
+        };
+        if record_video {
+            grab(sim, &mut frames)?;
+        }
+        let (mut max_reward, mut ret, mut steps) = (0f64, 0f64, 0);
+        for _ in 0..cfg.max_steps {
+            let t = Instant::now();
+            let a = policy.select_action(&observation(policy, &obs))?;
+            step_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            let a: Vec<f64> = a.iter().map(|&x| x as f64).collect();
+            obs = sim.step(&a)?;
+            steps += 1;
+            if record_video {
+                grab(sim, &mut frames)?;
+            }
+            ret += obs.reward;
+            max_reward = max_reward.max(obs.reward);
+            if obs.reward >= 4.0 {
+                break;
+            }
+        }
+        if record_video {
+            let p = cfg.out.join(format!("videos/episode_{k:03}_seed{seed}.mp4"));
+            encode_frames(
+                &p,
+                &frames,
+                cfg.video_size.0,
+                cfg.video_size.1,
+                50.0,
+                Codec::H264,
+            )?;
+            videos.push(p);
+        }
+        results.push(EpisodeResult {
+            seed,
+            max_reward,
+            ret,
+            success: max_reward >= 4.0,
+            steps,
+        });
+        if let Some(b) = progress {
+            b.inc(1);
+            let s = results.iter().filter(|r| r.success).count();
+            b.set_message(format!("{s}/{} successes", results.len()));
+        }
+    }
+    let n = results.len().max(1) as f64;
+    let mut stage_rates = [0.0; 4];
+    for (i, r) in stage_rates.iter_mut().enumerate() {
+        *r = results
+            .iter()
+            .filter(|e| e.max_reward >= (i + 1) as f64)
+            .count() as f64
+            / n;
+    }
+    step_ms.sort_by(f64::total_cmp);
+    let report = RolloutReport {
+        success_rate: stage_rates[3],
+        stage_rates,
+        mean_return: results.iter().map(|r| r.ret).sum::<f64>() / n,
+        episodes: results,
+        task: cfg.task,
+        ensemble: cfg.ensemble,
+        policy_step_median_ms: step_ms.get(step_ms.len() / 2).copied().unwrap_or(0.0),
+        videos,
+    };
+    let json = serde_json::to_string_pretty(&report).map_err(|e| EvalError::Invalid(e.to_string()))?;
+    let p = cfg.out.join("eval.json");
+    std::fs::write(&p, json).map_err(|e| EvalError::io(&p, e))?;
+    plot_summary(&report, &cfg.out.join("summary.png"))?;
+    Ok(report)
+}
+
+/// Stage rates as bars, and each episode's maximum reward.
+pub fn plot_summary(r: &RolloutReport, out: &Path) -> Result<(), EvalError> {
+    act_data::plot::register_font();
+    let err = |e: &dyn std::fmt::Display| EvalError::Invalid(format!("{}: plot: {e}", out.display()));
+    let root = BitMapBackend::new(out, (1000, 420)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let (left, right) = root.split_horizontally(400);
+    let mode = match r.ensemble {
+        Some(c) => format!("temporal ensembling {c}"),
+        None => "action queue".into(),
+    };
+    let mut c = ChartBuilder::on(&left)
+        .caption(
+            format!("{}: success {:.0}% ({mode})", r.task.name(), r.success_rate * 100.0),
+            ("sans-serif", 18),
+        )
+        .margin(12)
+        .x_label_area_size(30)
+        .y_label_area_size(40)
+        .build_cartesian_2d(0.5..4.5, 0.0..1.0)
+        .map_err(|e| err(&e))?;
+    c.configure_mesh()
+        .x_desc("reward stage reached")
+        .y_desc("share of episodes")
+        .draw()
+        .map_err(|e| err(&e))?;
+    c.draw_series(r.stage_rates.iter().enumerate().map(|(i, v)| {
+        let x = i as f64 + 1.0;
+        Rectangle::new([(x - 0.35, 0.0), (x + 0.35, *v)], RGBColor(31, 119, 180).filled())
+    }))
+    .map_err(|e| err(&e))?;
+    let n = r.episodes.len().max(1);
+    let mut c2 = ChartBuilder::on(&right)
+        .caption(
+            format!("max reward per episode (mean return {:.1})", r.mean_return),
+            ("sans-serif", 18),
+        )
+        .margin(12)
+        .x_label_area_size(30)
+        .y_label_area_size(40)
+        .build_cartesian_2d(0.0..n as f64, -0.2..4.2)
+        .map_err(|e| err(&e))?;
+    c2.configure_mesh()
+        .x_desc("episode")
+        .y_desc("max reward")
+        .draw()
+        .map_err(|e| err(&e))?;
+    c2.draw_series(r.episodes.iter().enumerate().map(|(i, e)| {
+        let color = if e.success {
+            RGBColor(44, 160, 44)
+        } else {
+            RGBColor(214, 39, 40)
+        };
+        Circle::new((i as f64 + 0.5, e.max_reward), 4, color.filled())
+    }))
+    .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}
