@@ -7,8 +7,9 @@ cd "$(dirname "$0")"
 VENV=sim/.venv
 PY=${ACT_SIM_PYTHON:-python3}
 
-# Headless rendering (MUJOCO_GL=egl) through Mesa.
+# Headless rendering (MUJOCO_GL=egl) through Mesa; a Python that can make virtualenvs.
 need=()
+"$PY" -m venv --help >/dev/null 2>&1 || need+=(python3-venv)
 for p in libegl1 libegl-mesa0 libopengl0 libgl1-mesa-dri; do
     dpkg -s "$p" >/dev/null 2>&1 || need+=("$p")
 done

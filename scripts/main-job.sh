@@ -1,25 +1,82 @@
 #!/usr/bin/env bash
-# The main job until training lands: inspect, check and sample the bundled LeRobot datasets with
-# act-data, import the bundled ALOHA HDF5 episodes and audit them, leaving the results in
-# out/main-job/.
+# The main job, end to end on a fresh machine: install the simulator, record 50 scripted
+# transfer-cube demonstrations in MuJoCo, check them with act-data, train the CPU state-only ACT
+# recipe (configs/aloha_sim_state.toml), evaluate it on 50 seeded episodes (action queue, then
+# temporal ensembling 0.01), and print the success rates. Everything lands in out/main-job/:
+#   transfer_cube/        the recorded LeRobot v3.0 dataset (+ .audit.json)
+#   train/                metrics.jsonl, loss.png, checkpoints/
+#   eval/, eval_ensemble/ eval.json, summary.png, videos/
+#   report/               metrics.jsonl, loss.png, eval.json, summary.png, videos, report.json
+# Restartable: a second run reuses the dataset, resumes or skips the training, redoes only what
+# is missing. MAIN_JOB_STEPS overrides the training steps (for a quick look).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+start=$(date +%s)
 bash scripts/setup-system.sh
+bash evals/setup-sim.sh
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/act-rs/target}"
-cargo build -p act-data --bin act-data
-bin="$CARGO_TARGET_DIR/debug/act-data"
+# The dev profile: optimized (see Cargo.toml) and shared with the tests, so burn builds once.
+cargo build -p act-data -p act-train -p act-eval
+bin="$CARGO_TARGET_DIR/debug"
 out=out/main-job
+ds=$out/transfer_cube
 mkdir -p "$out"
-ds=tests/fixtures/v30_mixed
-set -x
-"$bin" info "$ds"
-"$bin" info "$ds" --json > "$out/info.json"
-"$bin" stats "$ds" --json > "$out/stats.json"
-"$bin" validate tests/fixtures/v30_state
-"$bin" sample "$ds" --index 15 --chunk-size 10 --out "$out/sample-15.safetensors"
-"$bin" plot "$ds" --episode 2 --chunks 3 --chunk-size 8 --out "$out/chunks.png"
-rm -rf "$out/aloha" "$out/aloha.audit.json"
-"$bin" convert --from aloha-hdf5 tests/fixtures/aloha_hdf5 "$out/aloha" --task "transfer the cube"
-"$bin" audit "$out/aloha"
-set +x
-echo "main job done: results in $out/"
+stamp() { echo "[main-job $(( $(date +%s) - start )) s] $*"; }
+
+# 1. Demonstrations (kept when a previous run finished them).
+if [ ! -f "$ds/meta/act_rs_sim.json" ]; then
+    stamp "recording 50 scripted transfer-cube demonstrations"
+    rm -rf "$ds"
+    "$bin/act-eval" record --task transfer_cube --episodes 50 --seed 0 --out "$ds" --json | tail -1 > "$out/record.json"
+fi
+stamp "checking the dataset"
+"$bin/act-data" info "$ds"
+"$bin/act-data" audit "$ds" --expected-fps 50 --expected-frames 400
+"$bin/act-data" validate "$ds" || echo "(validate flags the dimensions above: see the note in README)"
+
+# 2. Training: resume an unfinished run, skip a finished one.
+steps=${MAIN_JOB_STEPS:-$(sed -n 's/^steps = \([0-9]*\)/\1/p' configs/aloha_sim_state.toml)}
+train=$out/train
+done_steps=0
+if [ -f "$train/checkpoints/last/training_state/state.json" ]; then
+    done_steps=$(sed -n 's/.*"step": *\([0-9]*\).*/\1/p' "$train/checkpoints/last/training_state/state.json")
+fi
+if [ "$done_steps" -ge "$steps" ]; then
+    stamp "training already done ($done_steps steps)"
+elif [ "$done_steps" -gt 0 ]; then
+    stamp "resuming training at step $done_steps of $steps"
+    "$bin/act-train" --resume "$train" --set "training.steps=$steps"
+else
+    stamp "training $steps steps"
+    rm -rf "$train"
+    "$bin/act-train" --config configs/aloha_sim_state.toml --set "dataset.path=$ds" \
+        --set "output.dir=$train" --set "training.steps=$steps"
+fi
+
+# 3. Evaluation: 50 seeded episodes (seeds 1000-1049, as LeRobot and the original ACT).
+ckpt=$train/checkpoints/last
+stamp "evaluating: action queue"
+"$bin/act-eval" rollout --checkpoint "$ckpt" --task transfer_cube --episodes 50 --seed 1000 \
+    --videos 3 --out "$out/eval" --json | tail -1 > "$out/eval/result.json"
+stamp "evaluating: temporal ensembling 0.01"
+"$bin/act-eval" rollout --checkpoint "$ckpt" --task transfer_cube --episodes 50 --seed 1000 \
+    --ensemble 0.01 --videos 1 --out "$out/eval_ensemble" --json | tail -1 > "$out/eval_ensemble/result.json"
+
+rate() { sed -n 's/.*"success_rate":\([0-9.]*\).*/\1/p' "$1"; }
+q=$(rate "$out/eval/result.json")
+e=$(rate "$out/eval_ensemble/result.json")
+total=$(( $(date +%s) - start ))
+cat > "$out/report.json" <<JSON
+{"task": "transfer_cube", "recipe": "configs/aloha_sim_state.toml", "steps": $steps,
+ "success_rate_queue": $q, "success_rate_ensemble_0.01": $e, "episodes": 50, "seconds": $total}
+JSON
+rep=$out/report
+rm -rf "$rep" && mkdir -p "$rep"
+cp "$train/metrics.jsonl" "$train/loss.png" "$out/report.json" "$rep/"
+cp "$out/eval/eval.json" "$out/eval/summary.png" "$rep/"
+cp "$out/eval_ensemble/eval.json" "$rep/eval_ensemble.json"
+cp "$out/eval_ensemble/summary.png" "$rep/summary_ensemble.png"
+cp -r "$out/eval/videos" "$rep/videos"
+stamp "done"
+echo "transfer cube, state-only ACT, 50 episodes: success $q (action queue), $e (temporal ensembling 0.01)"
+echo "report: $rep/ (metrics.jsonl, loss.png, eval.json, summary.png, videos/)"

@@ -47,22 +47,7 @@ pub struct BenchReport {
     pub config: String,
 }
 
-/// The process's peak resident set (VmHWM), in MB.
-pub fn peak_rss_mb() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
-                .map(|l| l.to_string())
-        })
-        .and_then(|l| {
-            l.split_whitespace()
-                .nth(1)
-                .and_then(|kb| kb.parse::<f64>().ok())
-        })
-        .map_or(0.0, |kb| kb / 1024.0)
-}
+pub use act_model::peak_rss_mb;
 
 /// A fixed pseudo-random observation of the policy's shapes.
 pub fn observation(policy: &Policy) -> Observation {

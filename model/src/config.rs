@@ -175,3 +175,32 @@ impl ActConfig {
             + self.features.env_state_dim.is_some() as usize
     }
 }
+
+/// The benchmark configurations, shared by `act-infer bench` and `act-train bench` and their
+/// PyTorch counterparts (tests/interop/bench_lerobot_*.py): LeRobot's default ACT with 14-D state
+/// and action and one `top` camera at 480x640 or 96x128, or no camera and a 7-D environment state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Preset {
+    Aloha,
+    Aloha96x128,
+    StateOnly,
+}
+
+impl Preset {
+    /// The config, the cameras with their (C, H, W), and a description.
+    pub fn config(self) -> (ActConfig, Vec<(String, [usize; 3])>, &'static str) {
+        let cam = |h, w| vec![("observation.images.top".to_string(), [3usize, h, w])];
+        let (env, cams, name) = match self {
+            Preset::Aloha => (None, cam(480, 640), "aloha (1 camera 480x640)"),
+            Preset::Aloha96x128 => (None, cam(96, 128), "aloha (1 camera 96x128)"),
+            Preset::StateOnly => (Some(7), vec![], "state-only (state 14 + env 7)"),
+        };
+        let f = ActFeatures {
+            state_dim: Some(14),
+            env_state_dim: env,
+            cameras: cams.iter().map(|(k, _)| k.clone()).collect(),
+            action_dim: 14,
+        };
+        (ActConfig::new(f), cams, name)
+    }
+}

@@ -19,7 +19,7 @@ pub mod transformer;
 pub mod weights;
 
 pub use act::{Act, ActInput, ActOutput};
-pub use config::{ActConfig, ActFeatures, Activation};
+pub use config::{ActConfig, ActFeatures, Activation, Preset};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
@@ -29,4 +29,21 @@ pub enum ModelError {
     Input(String),
     #[error("weights: {0}")]
     Weights(String),
+}
+
+/// The process's peak resident set (VmHWM), in MB.
+pub fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .map(|l| l.to_string())
+        })
+        .and_then(|l| {
+            l.split_whitespace()
+                .nth(1)
+                .and_then(|kb| kb.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
 }

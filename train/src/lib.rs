@@ -10,6 +10,7 @@
 //! - [`metrics`]: metrics.jsonl and loss.png.
 //! - [`trainer`]: the loop.
 
+pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod inputs;

@@ -90,27 +90,14 @@ fn device(d: DeviceArg) -> Result<Device> {
     }
 }
 
-fn preset(
-    p: Preset,
-) -> (
-    act_model::ActConfig,
-    act_infer::checkpoint::CameraShapes,
-    String,
-) {
-    use act_model::{ActConfig, ActFeatures};
-    let cam = |h, w| vec![("observation.images.top".to_string(), [3usize, h, w])];
-    let (env, cams, name) = match p {
-        Preset::Aloha => (None, cam(480, 640), "aloha (1 camera 480x640)"),
-        Preset::Aloha96x128 => (None, cam(96, 128), "aloha (1 camera 96x128)"),
-        Preset::StateOnly => (Some(7), vec![], "state-only (state 14 + env 7)"),
-    };
-    let f = ActFeatures {
-        state_dim: Some(14),
-        env_state_dim: env,
-        cameras: cams.iter().map(|(k, _)| k.clone()).collect(),
-        action_dim: 14,
-    };
-    (ActConfig::new(f), cams, name.to_string())
+fn preset(p: Preset) -> (act_model::ActConfig, act_infer::checkpoint::CameraShapes, String) {
+    let (c, cams, name) = match p {
+        Preset::Aloha => act_model::Preset::Aloha,
+        Preset::Aloha96x128 => act_model::Preset::Aloha96x128,
+        Preset::StateOnly => act_model::Preset::StateOnly,
+    }
+    .config();
+    (c, cams, name.to_string())
 }
 
 fn main() -> Result<()> {

@@ -63,11 +63,37 @@ enum Command {
         /// The directory to create.
         out: PathBuf,
     },
+    /// Time training steps on random inputs (no dataset): the step PyTorch LeRobot is compared on
+    /// (scripts/bench-train-vs-pytorch.sh).
+    Bench {
+        #[arg(long, value_enum, default_value = "aloha96x128")]
+        preset: Preset,
+        #[arg(long, default_value_t = 8)]
+        batch_size: usize,
+        #[arg(long, default_value_t = 10)]
+        steps: usize,
+        /// CPU threads (default: one per core).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Clone, Copy, ValueEnum)]
 enum Format {
     Lerobot,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Preset {
+    /// LeRobot's ALOHA sim defaults: 14-D state and action, one 480x640 camera, dim 512.
+    Aloha,
+    /// The same at 96x128.
+    Aloha96x128,
+    /// Joint state and environment state, no camera, dim 512.
+    StateOnly,
 }
 
 fn main() -> Result<()> {
@@ -88,6 +114,39 @@ fn main() -> Result<()> {
             let dir = checkpoint::resolve(&ckpt)?;
             checkpoint::export_lerobot(&dir, &out)?;
             println!("exported {} -> {}", dir.display(), out.display());
+            Ok(())
+        }
+        Some(Command::Bench {
+            preset,
+            batch_size,
+            steps,
+            threads,
+            json,
+        }) => {
+            if let Some(n) = threads {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(n)
+                    .build_global()
+                    .context("setting the thread count")?;
+            }
+            let (c, cams, name) = match preset {
+                Preset::Aloha => act_model::Preset::Aloha,
+                Preset::Aloha96x128 => act_model::Preset::Aloha96x128,
+                Preset::StateOnly => act_model::Preset::StateOnly,
+            }
+            .config();
+            if steps == 0 || batch_size == 0 {
+                bail!("--steps and --batch-size must be at least 1");
+            }
+            let r = act_train::bench::run(&c, &cams, name, batch_size, steps, &burn::tensor::Device::flex())?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{}: batch {}, {} threads: training step median {:.0} ms (min {:.0}, p90 {:.0}), first {:.0} ms, {:.1} samples/s, peak RSS {:.0} MB",
+                    r.config, r.batch_size, r.threads, r.step_median_ms, r.step_min_ms, r.step_p90_ms, r.first_step_ms, r.samples_per_s, r.peak_rss_mb
+                );
+            }
             Ok(())
         }
         None => run(cli.run),

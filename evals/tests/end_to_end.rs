@@ -1,0 +1,94 @@
+//! The main job's path in small: scripted demonstrations from the real simulator, a few training
+//! steps of the tiny recipe, a rollout of the trained checkpoint in the simulator. Checks that
+//! every artifact is produced and well formed; success rates belong to the measured runs.
+
+use std::path::Path;
+
+use act_eval::record::{RecordConfig, record};
+use act_eval::rollout::{RolloutConfig, rollout};
+use act_eval::sim::{Quality, Sim, SimConfig, Task};
+use act_infer::Policy;
+use act_train::trainer::RunOptions;
+use act_train::{TrainConfig, train};
+use burn::tensor::Device;
+
+#[test]
+fn record_train_rollout() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("demos");
+    let mut sim = Sim::start(SimConfig::discover().expect("run evals/setup-sim.sh")).unwrap();
+    let rec = record(
+        &mut sim,
+        &RecordConfig {
+            task: Task::TransferCube,
+            episodes: 3,
+            seed: 0,
+            max_attempts: 6,
+            keep_failed: false,
+            cameras: vec![],
+            size: (480, 640),
+            quality: Quality::Stock,
+            out: ds.clone(),
+        },
+        None,
+    )
+    .unwrap();
+    assert_eq!(rec.kept, 3);
+
+    let cfg_path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/test_tiny.toml");
+    let run = dir.path().join("run");
+    let cfg = TrainConfig::load(
+        &cfg_path,
+        &[
+            format!("dataset.path={}", ds.display()),
+            format!("output.dir={}", run.display()),
+            "training.steps=30".into(),
+            "training.val_freq=0".into(),
+            "dataset.val_fraction=0.0".into(),
+        ],
+    )
+    .unwrap();
+    let out = train(&cfg, &RunOptions::default()).unwrap();
+    assert_eq!(out.steps_done, 30);
+    assert!(run.join("metrics.jsonl").is_file() && run.join("loss.png").is_file());
+
+    let mut policy = Policy::load(&out.last_checkpoint, &Device::flex()).unwrap();
+    let eval = dir.path().join("eval");
+    let r = rollout(
+        &mut sim,
+        &mut policy,
+        &RolloutConfig {
+            task: Task::TransferCube,
+            episodes: 2,
+            seed: 1000,
+            ensemble: Some(0.01),
+            max_steps: 40,
+            videos: 1,
+            video_camera: "top".into(),
+            video_size: (96, 128),
+            quality: Quality::Fastest,
+            out: eval.clone(),
+        },
+        None,
+    )
+    .unwrap();
+    assert_eq!(r.episodes.len(), 2);
+    assert!(r.episodes.iter().all(|e| e.steps > 0 && e.steps <= 40));
+    assert!((0.0..=1.0).contains(&r.success_rate));
+    assert!(r.stage_rates.windows(2).all(|w| w[0] >= w[1]), "{:?}", r.stage_rates);
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(eval.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(json["episodes"].as_array().unwrap().len(), 2);
+    for k in ["success_rate", "stage_rates", "mean_return"] {
+        assert!(!json[k].is_null(), "{k}");
+    }
+    let png = std::fs::read(eval.join("summary.png")).unwrap();
+    assert_eq!(&png[..4], b"\x89PNG");
+    // The video decodes back to the frames of the episode: initial frame plus one per step.
+    let video = &r.videos[0];
+    let steps = r.episodes[0].steps;
+    let frames =
+        act_data::video::decode_frames(video, 0.0, steps + 1, 50.0, (96, 128), (96, 128)).unwrap();
+    assert_eq!(frames.len(), (steps + 1) * 96 * 128 * 3);
+    sim.close().unwrap();
+}

@@ -1,0 +1,111 @@
+//! `act-train bench`: the time of one training step (forward with the VAE, masked L1 + KL loss,
+//! backward, global-norm clip, AdamW) at a given batch size, on random inputs, with peak RSS; the
+//! same step tests/interop/bench_lerobot_train.py times in PyTorch LeRobot.
+
+use std::time::Instant;
+
+use act_model::loss::act_loss;
+use act_model::{Act, ActConfig, ActInput};
+use burn::optim::GradientsParams;
+use burn::tensor::{Bool, Device, Distribution, Tensor};
+use serde::Serialize;
+
+use crate::TrainError;
+use crate::optim::{AdamW, AdamWConfig, GroupLr, clip_coefficient, global_grad_norm};
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainBench {
+    pub config: String,
+    pub batch_size: usize,
+    pub steps: usize,
+    pub threads: usize,
+    pub first_step_ms: f64,
+    pub step_median_ms: f64,
+    pub step_min_ms: f64,
+    pub step_p90_ms: f64,
+    pub samples_per_s: f64,
+    pub peak_rss_mb: f64,
+    pub device: String,
+}
+
+fn random_input(c: &ActConfig, cams: &[(String, [usize; 3])], b: usize, d: &Device) -> ActInput {
+    let f = &c.features;
+    let n = |shape: [usize; 2]| Tensor::<2>::random(shape, Distribution::Normal(0.0, 1.0), d);
+    // The last fifth of every chunk padded, as near an episode's end.
+    let pad: Vec<bool> = (0..b * c.chunk_size)
+        .map(|i| i % c.chunk_size >= c.chunk_size * 4 / 5)
+        .collect();
+    ActInput {
+        state: f.state_dim.map(|s| n([b, s])),
+        env_state: f.env_state_dim.map(|e| n([b, e])),
+        images: cams
+            .iter()
+            .map(|(_, [ch, h, w])| Tensor::random([b, *ch, *h, *w], Distribution::Normal(0.0, 1.0), d))
+            .collect(),
+        action: Some(Tensor::random(
+            [b, c.chunk_size, f.action_dim],
+            Distribution::Normal(0.0, 1.0),
+            d,
+        )),
+        action_is_pad: Some(Tensor::<2, Bool>::from_data(
+            burn::tensor::TensorData::new(pad, [b, c.chunk_size]),
+            d,
+        )),
+    }
+}
+
+/// Times `steps` training steps (after one untimed first step) of `config` at `batch_size`.
+pub fn run(
+    config: &ActConfig,
+    cameras: &[(String, [usize; 3])],
+    name: &str,
+    batch_size: usize,
+    steps: usize,
+    device: &Device,
+) -> Result<TrainBench, TrainError> {
+    let ad = device.clone().autodiff();
+    ad.seed(0);
+    let mut model = Act::new(config, &ad)?;
+    let mut optim = AdamW::new(AdamWConfig {
+        betas: [0.9, 0.999],
+        eps: 1e-8,
+        weight_decay: 1e-4,
+    });
+    let lr = GroupLr {
+        lr: 1e-5,
+        lr_backbone: 1e-5,
+    };
+    let mut times = Vec::with_capacity(steps + 1);
+    for _ in 0..=steps {
+        let input = random_input(config, cameras, batch_size, &ad);
+        let t = Instant::now();
+        let out = model.forward(&input, true, None)?;
+        let (Some(target), Some(pad)) = (input.action.clone(), input.action_is_pad.clone()) else {
+            return Err(TrainError::Invalid("bench input without actions".into()));
+        };
+        let loss = act_loss(target, out.actions, pad, out.latent.as_ref(), config.kl_weight);
+        let grads = GradientsParams::from_grads(loss.loss.backward(), &model);
+        let norm = global_grad_norm(&model, &grads);
+        model = optim.step(lr, model, grads, clip_coefficient(norm, 10.0));
+        // Wait for the device: the step is done when the weights are.
+        let _ = model.action_head.weight.val().into_data();
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let first = times.remove(0);
+    times.sort_by(f64::total_cmp);
+    let q = |p: f64| times[((times.len() - 1) as f64 * p).round() as usize];
+    let median = q(0.5);
+    Ok(TrainBench {
+        config: name.to_string(),
+        batch_size,
+        steps,
+        threads: rayon::current_num_threads(),
+        first_step_ms: first,
+        step_median_ms: median,
+        step_min_ms: q(0.0),
+        step_p90_ms: q(0.9),
+        samples_per_s: batch_size as f64 * 1e3 / median,
+        peak_rss_mb: act_model::peak_rss_mb(),
+        device: format!("{device:?}"),
+    })
+}
