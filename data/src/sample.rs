@@ -54,10 +54,14 @@ pub struct NoFrames;
 
 impl FrameSource for NoFrames {
     fn frame_size(&self, key: &str) -> Result<(usize, usize)> {
-        Err(DataError::Invalid(format!("no frames are read for `{key}`")))
+        Err(DataError::Invalid(format!(
+            "no frames are read for `{key}`"
+        )))
     }
     fn frame(&self, key: &str, _index: usize) -> Result<Cow<'_, [u8]>> {
-        Err(DataError::Invalid(format!("no frames are read for `{key}`")))
+        Err(DataError::Invalid(format!(
+            "no frames are read for `{key}`"
+        )))
     }
     fn provides(&self, _key: &str) -> bool {
         false

@@ -90,11 +90,20 @@ pub fn read_frame(r: &mut impl Read) -> Result<Option<Message>, EvalError> {
         .cloned()
         .unwrap_or_default();
     for s in specs {
-        let name = s.get("name").and_then(Value::as_str).unwrap_or("").to_string();
+        let name = s
+            .get("name")
+            .and_then(Value::as_str)
+            .unwrap_or("")
+            .to_string();
         let shape: Vec<usize> = s
             .get("shape")
             .and_then(Value::as_array)
-            .map(|a| a.iter().filter_map(Value::as_u64).map(|x| x as usize).collect())
+            .map(|a| {
+                a.iter()
+                    .filter_map(Value::as_u64)
+                    .map(|x| x as usize)
+                    .collect()
+            })
             .unwrap_or_default();
         let count: usize = shape.iter().product();
         let dtype = s.get("dtype").and_then(Value::as_str).unwrap_or("");
@@ -104,7 +113,9 @@ pub fn read_frame(r: &mut impl Read) -> Result<Option<Message>, EvalError> {
             other => return Err(EvalError::Protocol(format!("`{name}`: dtype {other:?}"))),
         };
         let bytes = data.get(off..off + size).ok_or_else(|| {
-            EvalError::Protocol(format!("`{name}` runs past the frame ({size} bytes at {off} of {n})"))
+            EvalError::Protocol(format!(
+                "`{name}` runs past the frame ({size} bytes at {off} of {n})"
+            ))
         })?;
         let d = if dtype == "f64" {
             Data::F64(
@@ -129,7 +140,12 @@ mod tests {
     #[test]
     fn frames_round_trip_and_bad_frames_are_errors() {
         let mut buf = Vec::new();
-        write_frame(&mut buf, &json!({"cmd": "step"}), &[("action", &[0.1, -2.5, 1e-300])]).unwrap();
+        write_frame(
+            &mut buf,
+            &json!({"cmd": "step"}),
+            &[("action", &[0.1, -2.5, 1e-300])],
+        )
+        .unwrap();
         let m = read_frame(&mut buf.as_slice()).unwrap().unwrap();
         assert_eq!(m.header["cmd"], "step");
         assert_eq!(m.tensors["action"].data, Data::F64(vec![0.1, -2.5, 1e-300]));

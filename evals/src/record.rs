@@ -134,7 +134,12 @@ pub fn demonstrate(sim: &mut Sim, cfg: &RecordConfig, seed: u64) -> Result<Demo,
     let mut images: BTreeMap<String, Vec<u8>> = cfg
         .cameras
         .iter()
-        .map(|c| (c.clone(), Vec::with_capacity(n * cfg.size.0 * cfg.size.1 * 3)))
+        .map(|c| {
+            (
+                c.clone(),
+                Vec::with_capacity(n * cfg.size.0 * cfg.size.1 * 3),
+            )
+        })
         .collect();
     let mut max_reward: f64 = 0.0;
     for a in joints.iter().take(n) {

@@ -161,7 +161,9 @@ pub fn rollout(
             }
         }
         if record_video {
-            let p = cfg.out.join(format!("videos/episode_{k:03}_seed{seed}.mp4"));
+            let p = cfg
+                .out
+                .join(format!("videos/episode_{k:03}_seed{seed}.mp4"));
             encode_frames(
                 &p,
                 &frames,
@@ -205,7 +207,8 @@ pub fn rollout(
         policy_step_median_ms: step_ms.get(step_ms.len() / 2).copied().unwrap_or(0.0),
         videos,
     };
-    let json = serde_json::to_string_pretty(&report).map_err(|e| EvalError::Invalid(e.to_string()))?;
+    let json =
+        serde_json::to_string_pretty(&report).map_err(|e| EvalError::Invalid(e.to_string()))?;
     let p = cfg.out.join("eval.json");
     std::fs::write(&p, json).map_err(|e| EvalError::io(&p, e))?;
     plot_summary(&report, &cfg.out.join("summary.png"))?;
@@ -215,7 +218,8 @@ pub fn rollout(
 /// Stage rates as bars, and each episode's maximum reward.
 pub fn plot_summary(r: &RolloutReport, out: &Path) -> Result<(), EvalError> {
     act_data::plot::register_font();
-    let err = |e: &dyn std::fmt::Display| EvalError::Invalid(format!("{}: plot: {e}", out.display()));
+    let err =
+        |e: &dyn std::fmt::Display| EvalError::Invalid(format!("{}: plot: {e}", out.display()));
     let root = BitMapBackend::new(out, (1000, 420)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let (left, right) = root.split_horizontally(400);
@@ -225,7 +229,11 @@ pub fn plot_summary(r: &RolloutReport, out: &Path) -> Result<(), EvalError> {
     };
     let mut c = ChartBuilder::on(&left)
         .caption(
-            format!("{}: success {:.0}% ({mode})", r.task.name(), r.success_rate * 100.0),
+            format!(
+                "{}: success {:.0}% ({mode})",
+                r.task.name(),
+                r.success_rate * 100.0
+            ),
             ("sans-serif", 18),
         )
         .margin(12)
@@ -240,7 +248,10 @@ pub fn plot_summary(r: &RolloutReport, out: &Path) -> Result<(), EvalError> {
         .map_err(|e| err(&e))?;
     c.draw_series(r.stage_rates.iter().enumerate().map(|(i, v)| {
         let x = i as f64 + 1.0;
-        Rectangle::new([(x - 0.35, 0.0), (x + 0.35, *v)], RGBColor(31, 119, 180).filled())
+        Rectangle::new(
+            [(x - 0.35, 0.0), (x + 0.35, *v)],
+            RGBColor(31, 119, 180).filled(),
+        )
     }))
     .map_err(|e| err(&e))?;
     let n = r.episodes.len().max(1);

@@ -283,7 +283,9 @@ impl Sim {
                     Ok(m)
                 } else {
                     let e = m.header.get("error").and_then(Value::as_str).unwrap_or("?");
-                    Err(EvalError::Sim(format!("{cmd} failed in the simulator: {e}")))
+                    Err(EvalError::Sim(format!(
+                        "{cmd} failed in the simulator: {e}"
+                    )))
                 }
             }
             Ok(Ok(None)) | Err(RecvTimeoutError::Disconnected) => {
@@ -368,12 +370,18 @@ fn obs(m: Message) -> Result<Obs, EvalError> {
     let qpos = f64s("qpos").unwrap_or_default();
     let qvel = f64s("qvel").unwrap_or_default();
     let env_state = f64s("env_state").unwrap_or_default();
-    let (mocap_left, mocap_right, gripper_ctrl) =
-        (f64s("mocap_left"), f64s("mocap_right"), f64s("gripper_ctrl"));
+    let (mocap_left, mocap_right, gripper_ctrl) = (
+        f64s("mocap_left"),
+        f64s("mocap_right"),
+        f64s("gripper_ctrl"),
+    );
     let mut images = BTreeMap::new();
     for (k, v) in t {
         if let (Some(cam), Data::U8(rgb)) = (k.strip_prefix("image."), v.data) {
-            if v.shape.len() != 3 || v.shape[2] != 3 || rgb.len() != v.shape.iter().product::<usize>() {
+            if v.shape.len() != 3
+                || v.shape[2] != 3
+                || rgb.len() != v.shape.iter().product::<usize>()
+            {
                 return Err(EvalError::Protocol(format!(
                     "image `{cam}` has shape {:?}",
                     v.shape
@@ -396,7 +404,11 @@ fn obs(m: Message) -> Result<Obs, EvalError> {
         mocap_left,
         mocap_right,
         gripper_ctrl,
-        reward: m.header.get("reward").and_then(Value::as_f64).unwrap_or(0.0),
+        reward: m
+            .header
+            .get("reward")
+            .and_then(Value::as_f64)
+            .unwrap_or(0.0),
         images,
     })
 }

@@ -75,7 +75,11 @@ fn record_train_rollout() {
     assert_eq!(r.episodes.len(), 2);
     assert!(r.episodes.iter().all(|e| e.steps > 0 && e.steps <= 40));
     assert!((0.0..=1.0).contains(&r.success_rate));
-    assert!(r.stage_rates.windows(2).all(|w| w[0] >= w[1]), "{:?}", r.stage_rates);
+    assert!(
+        r.stage_rates.windows(2).all(|w| w[0] >= w[1]),
+        "{:?}",
+        r.stage_rates
+    );
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(eval.join("eval.json")).unwrap()).unwrap();
     assert_eq!(json["episodes"].as_array().unwrap().len(), 2);

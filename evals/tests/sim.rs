@@ -78,7 +78,11 @@ fn a_stalled_simulator_times_out_with_its_stderr() {
         .unwrap();
     let t = Instant::now();
     let e = s.step(&[0.0; 14]).unwrap_err().to_string();
-    assert!(t.elapsed() < Duration::from_secs(8), "took {:?}", t.elapsed());
+    assert!(
+        t.elapsed() < Duration::from_secs(8),
+        "took {:?}",
+        t.elapsed()
+    );
     assert!(e.contains("did not answer") && e.contains("2 s"), "{e}");
 }
 

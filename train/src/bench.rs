@@ -40,7 +40,9 @@ fn random_input(c: &ActConfig, cams: &[(String, [usize; 3])], b: usize, d: &Devi
         env_state: f.env_state_dim.map(|e| n([b, e])),
         images: cams
             .iter()
-            .map(|(_, [ch, h, w])| Tensor::random([b, *ch, *h, *w], Distribution::Normal(0.0, 1.0), d))
+            .map(|(_, [ch, h, w])| {
+                Tensor::random([b, *ch, *h, *w], Distribution::Normal(0.0, 1.0), d)
+            })
             .collect(),
         action: Some(Tensor::random(
             [b, c.chunk_size, f.action_dim],
@@ -83,7 +85,13 @@ pub fn run(
         let (Some(target), Some(pad)) = (input.action.clone(), input.action_is_pad.clone()) else {
             return Err(TrainError::Invalid("bench input without actions".into()));
         };
-        let loss = act_loss(target, out.actions, pad, out.latent.as_ref(), config.kl_weight);
+        let loss = act_loss(
+            target,
+            out.actions,
+            pad,
+            out.latent.as_ref(),
+            config.kl_weight,
+        );
         let grads = GradientsParams::from_grads(loss.loss.backward(), &model);
         let norm = global_grad_norm(&model, &grads);
         model = optim.step(lr, model, grads, clip_coefficient(norm, 10.0));

@@ -154,7 +154,12 @@ fn features_json(f: &PolicyFeatures, keys: &[&String]) -> Value {
 fn stats_tensors(f: &PolicyFeatures) -> Named {
     let mut named = Named::new();
     for (k, s) in &f.stats {
-        for (what, v) in [("mean", &s.mean), ("std", &s.std), ("min", &s.min), ("max", &s.max)] {
+        for (what, v) in [
+            ("mean", &s.mean),
+            ("std", &s.std),
+            ("min", &s.min),
+            ("max", &s.max),
+        ] {
             named.insert(format!("{k}.{what}"), (s.shape.clone(), v.clone()));
         }
     }

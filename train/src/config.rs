@@ -190,13 +190,14 @@ impl TrainConfig {
             ("min_lr_ratio", t.min_lr_ratio),
         ] {
             if !v.is_finite() || v < 0.0 {
-                return Err(format!(
-                    "training.{k} = {v}: expected a finite value >= 0"
-                ));
+                return Err(format!("training.{k} = {v}: expected a finite value >= 0"));
             }
         }
         if t.betas.iter().any(|b| !(0.0..1.0).contains(b)) {
-            return Err(format!("training.betas = {:?}: each must be in [0, 1)", t.betas));
+            return Err(format!(
+                "training.betas = {:?}: each must be in [0, 1)",
+                t.betas
+            ));
         }
         if !(0.0..1.0).contains(&self.dataset.val_fraction) {
             return Err(format!(

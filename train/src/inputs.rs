@@ -4,9 +4,9 @@
 
 use std::collections::BTreeMap;
 
+use act_data::LeRobotDataset;
 use act_data::batch::Batch;
 use act_data::sample::HostData;
-use act_data::LeRobotDataset;
 use act_model::{ActFeatures, ActInput};
 use burn::tensor::{Device, Tensor, TensorData};
 
@@ -168,9 +168,10 @@ impl PolicyFeatures {
             let Some(s) = self.stats.get(key) else {
                 continue;
             };
-            let t = batch.entries.get_mut(key).ok_or_else(|| {
-                TrainError::Invalid(format!("the batch has no `{key}`"))
-            })?;
+            let t = batch
+                .entries
+                .get_mut(key)
+                .ok_or_else(|| TrainError::Invalid(format!("the batch has no `{key}`")))?;
             let HostData::F32(v) = &mut t.data else {
                 return Err(TrainError::Invalid(format!("`{key}` is not float")));
             };

@@ -92,7 +92,8 @@ pub fn read(path: &Path) -> Result<Vec<Record>, TrainError> {
 /// The training and validation loss (and L1) against the step, log-scaled, as a PNG.
 pub fn plot_loss(records: &[Record], out: &Path, title: &str) -> Result<(), TrainError> {
     act_data::plot::register_font();
-    let err = |e: &dyn std::fmt::Display| TrainError::Invalid(format!("{}: plot: {e}", out.display()));
+    let err =
+        |e: &dyn std::fmt::Display| TrainError::Invalid(format!("{}: plot: {e}", out.display()));
     let series = |split: &str, f: fn(&Record) -> f64| -> Vec<(f64, f64)> {
         records
             .iter()
@@ -102,7 +103,11 @@ pub fn plot_loss(records: &[Record], out: &Path, title: &str) -> Result<(), Trai
             .collect()
     };
     let lines = [
-        ("train loss", series("train", |r| r.loss), RGBColor(31, 119, 180)),
+        (
+            "train loss",
+            series("train", |r| r.loss),
+            RGBColor(31, 119, 180),
+        ),
         ("train L1", series("train", |r| r.l1), RGBColor(44, 160, 44)),
         ("val loss", series("val", |r| r.loss), RGBColor(214, 39, 40)),
     ];

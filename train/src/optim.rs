@@ -360,7 +360,10 @@ mod tests {
             );
             let norm = global_grad_norm(&toy, &grads);
             let want_norm = f["norm"].1[step] as f64;
-            assert!((norm - want_norm).abs() < 1e-5 * want_norm, "{norm} vs {want_norm}");
+            assert!(
+                (norm - want_norm).abs() < 1e-5 * want_norm,
+                "{norm} vs {want_norm}"
+            );
             toy = opt.step(
                 GroupLr {
                     lr,

@@ -65,9 +65,13 @@ pub fn device(kind: DeviceKind) -> Result<Device, TrainError> {
     }
 }
 
+/// Mixed into the seed of validation passes, so they draw other noise than training steps.
+const VAL_SEED: u64 = 0x0056_414C;
+
 /// splitmix64: well-spread per-step seeds from (seed, step).
 pub fn step_seed(seed: u64, step: u64) -> u64 {
-    let mut z = (seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15)).wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z =
+        (seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15)).wrapping_add(0x9E37_79B9_7F4A_7C15);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)
@@ -136,7 +140,11 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> Result<Outcome, TrainError
     }
     let run_dir = cfg.output.dir.clone();
     let ckpt_root = run_dir.join("checkpoints");
-    let resume = opts.resume.as_deref().map(checkpoint::resolve).transpose()?;
+    let resume = opts
+        .resume
+        .as_deref()
+        .map(checkpoint::resolve)
+        .transpose()?;
     if resume.is_none() && ckpt_root.join("last").exists() {
         return Err(TrainError::Invalid(format!(
             "{}: holds a run already; continue it with --resume {} or choose another output.dir",
@@ -300,7 +308,9 @@ impl Run {
             let batch = epoch_iter
                 .as_mut()
                 .and_then(|(_, it)| it.next())
-                .ok_or_else(|| TrainError::Invalid(format!("epoch {epoch} ran out of batches")))??;
+                .ok_or_else(|| {
+                    TrainError::Invalid(format!("epoch {epoch} ran out of batches"))
+                })??;
             iv.wait_s += wait.elapsed().as_secs_f64();
 
             ad.seed(step_seed(t.seed, step));
@@ -336,12 +346,7 @@ impl Run {
                 });
             }
             let lr = schedule::rates(&t, step);
-            model = optim.step(
-                lr,
-                model,
-                grads,
-                clip_coefficient(norm, t.grad_clip_norm),
-            );
+            model = optim.step(lr, model, grads, clip_coefficient(norm, t.grad_clip_norm));
             self.state.step += 1;
             let done = self.state.step;
             iv.steps += 1;
@@ -372,18 +377,14 @@ impl Run {
                 })?;
                 iv = Interval::default();
             }
-            if t.val_freq > 0 && (done.is_multiple_of(t.val_freq) || done == t.steps) {
-                if let Some(r) = self.validate(&model, done)? {
-                    if let Some(b) = &bar {
-                        b.println(format!("step {done}: val loss {:.4}", r.loss));
-                    }
-                    log.write(&r)?;
+            let val_due = t.val_freq > 0 && (done.is_multiple_of(t.val_freq) || done == t.steps);
+            if val_due && let Some(r) = self.validate(&model, done)? {
+                if let Some(b) = &bar {
+                    b.println(format!("step {done}: val loss {:.4}", r.loss));
                 }
+                log.write(&r)?;
             }
-            let stop = opts
-                .stop
-                .as_ref()
-                .is_some_and(|s| s.load(Ordering::SeqCst));
+            let stop = opts.stop.as_ref().is_some_and(|s| s.load(Ordering::SeqCst));
             let periodic = t.save_freq > 0 && done.is_multiple_of(t.save_freq);
             if periodic || stop || done == t.steps {
                 let dir = self.save(&model, &optim)?;
@@ -447,9 +448,13 @@ impl Run {
         };
         let model = model.valid();
         let (mut n, mut loss, mut l1, mut kld) = (0usize, 0.0, 0.0, 0.0);
-        for (i, batch) in val.epoch(0, 0).take(self.cfg.training.val_batches.max(1)).enumerate() {
+        for (i, batch) in val
+            .epoch(0, 0)
+            .take(self.cfg.training.val_batches.max(1))
+            .enumerate()
+        {
             self.device
-                .seed(step_seed(self.cfg.training.seed ^ 0x5641_4C, i as u64));
+                .seed(step_seed(self.cfg.training.seed ^ VAL_SEED, i as u64));
             let input = self.features.to_input(batch?, &self.device)?;
             let (Some(target), Some(pad)) = (input.action.clone(), input.action_is_pad.clone())
             else {

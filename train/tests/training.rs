@@ -77,10 +77,16 @@ fn smoke_test_learns_and_writes_a_loadable_checkpoint() {
     assert_eq!(losses.len(), 100);
     let mean = |s: &[(u64, f64)]| s.iter().map(|x| x.1).sum::<f64>() / s.len() as f64;
     let (first, last) = (mean(&losses[..20]), mean(&losses[80..]));
-    assert!(last < 0.5 * first, "loss did not fall: first 20 {first}, last 20 {last}");
+    assert!(
+        last < 0.5 * first,
+        "loss did not fall: first 20 {first}, last 20 {last}"
+    );
     let recs = metrics::read(&out.join("metrics.jsonl")).unwrap();
     let val: Vec<&Record> = recs.iter().filter(|r| r.split == "val").collect();
-    assert_eq!(val.iter().map(|r| r.step).collect::<Vec<_>>(), [25, 50, 75, 100]);
+    assert_eq!(
+        val.iter().map(|r| r.step).collect::<Vec<_>>(),
+        [25, 50, 75, 100]
+    );
     assert!(recs.iter().filter(|r| r.split == "train").all(|r| {
         r.grad_norm.is_some_and(f64::is_finite)
             && r.samples_per_s.is_some_and(|s| s > 0.0)
@@ -96,7 +102,11 @@ fn smoke_test_learns_and_writes_a_loadable_checkpoint() {
     for f in act_train::checkpoint::LEROBOT_FILES {
         assert!(last.join(f).is_file(), "{f} missing");
     }
-    for f in ["stats.json", "train_config.toml", "training_state/optimizer.safetensors"] {
+    for f in [
+        "stats.json",
+        "train_config.toml",
+        "training_state/optimizer.safetensors",
+    ] {
         assert!(last.join(f).is_file(), "{f} missing");
     }
 
@@ -173,7 +183,12 @@ fn interrupt_saves_a_checkpoint() {
         .args(["--config", cfg.to_str().unwrap(), "--quiet"])
         .args(["--set", &format!("dataset.path={}", ds.display())])
         .args(["--set", &format!("output.dir={}", out.display())])
-        .args(["--set", "training.steps=100000", "--set", "training.save_freq=0"])
+        .args([
+            "--set",
+            "training.steps=100000",
+            "--set",
+            "training.save_freq=0",
+        ])
         .env("RUST_BACKTRACE", "0")
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
@@ -191,7 +206,12 @@ fn interrupt_saves_a_checkpoint() {
         .unwrap();
     assert!(st.success());
     let o = child.wait_with_output().unwrap();
-    assert_eq!(o.status.code(), Some(130), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        o.status.code(),
+        Some(130),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let state = act_train::checkpoint::read_state(&out.join("checkpoints/last")).unwrap();
     assert!(state.step >= 3 && state.step < 100000);
     assert!(String::from_utf8_lossy(&o.stderr).contains("--resume"));
@@ -216,7 +236,10 @@ fn a_diverging_loss_stops_with_the_step_and_last_checkpoint() {
     );
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("step ") && err.contains("Last good checkpoint"), "{err}");
+    assert!(
+        err.contains("step ") && err.contains("Last good checkpoint"),
+        "{err}"
+    );
     assert!(err.contains("checkpoints/0000"), "{err}");
 }
 
@@ -232,7 +255,10 @@ fn config_errors_name_the_key_and_the_file() {
     let o = act_train(&["--config", bad.to_str().unwrap()]);
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("bad.toml") && err.contains("learning_rate"), "{err}");
+    assert!(
+        err.contains("bad.toml") && err.contains("learning_rate"),
+        "{err}"
+    );
     let o = act_train(&[
         "--config",
         bad.to_str().unwrap(),
@@ -245,7 +271,10 @@ fn config_errors_name_the_key_and_the_file() {
     std::fs::remove_file(ds.join("meta/stats.json")).unwrap();
     let o = run(&ds, &tmp.path().join("run"), &[]);
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("stats.json") && err.contains("act-data stats"), "{err}");
+    assert!(
+        err.contains("stats.json") && err.contains("act-data stats"),
+        "{err}"
+    );
 }
 
 /// `act-train export` writes the directory LeRobot loads; act-infer gives the same actions from it
@@ -283,12 +312,11 @@ fn export_lerobot_round_trips() {
         env_state: Some(vec![0.1, 0.5, 0.05, 1.0, 0.0, 0.0, 0.0]),
         ..Default::default()
     };
-    assert_eq!(a.predict_chunk(&obs).unwrap(), b.predict_chunk(&obs).unwrap());
+    assert_eq!(
+        a.predict_chunk(&obs).unwrap(),
+        b.predict_chunk(&obs).unwrap()
+    );
     // Exporting over an existing directory is refused.
-    let again = act_train(&[
-        "export",
-        out.to_str().unwrap(),
-        exported.to_str().unwrap(),
-    ]);
+    let again = act_train(&["export", out.to_str().unwrap(), exported.to_str().unwrap()]);
     assert!(!again.status.success());
 }

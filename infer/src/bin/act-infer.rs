@@ -90,7 +90,13 @@ fn device(d: DeviceArg) -> Result<Device> {
     }
 }
 
-fn preset(p: Preset) -> (act_model::ActConfig, act_infer::checkpoint::CameraShapes, String) {
+fn preset(
+    p: Preset,
+) -> (
+    act_model::ActConfig,
+    act_infer::checkpoint::CameraShapes,
+    String,
+) {
     let (c, cams, name) = match p {
         Preset::Aloha => act_model::Preset::Aloha,
         Preset::Aloha96x128 => act_model::Preset::Aloha96x128,

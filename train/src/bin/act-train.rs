@@ -99,8 +99,7 @@ enum Preset {
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .with_writer(std::io::stderr)
         .init();
@@ -138,13 +137,28 @@ fn main() -> Result<()> {
             if steps == 0 || batch_size == 0 {
                 bail!("--steps and --batch-size must be at least 1");
             }
-            let r = act_train::bench::run(&c, &cams, name, batch_size, steps, &burn::tensor::Device::flex())?;
+            let r = act_train::bench::run(
+                &c,
+                &cams,
+                name,
+                batch_size,
+                steps,
+                &burn::tensor::Device::flex(),
+            )?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
                 println!(
                     "{}: batch {}, {} threads: training step median {:.0} ms (min {:.0}, p90 {:.0}), first {:.0} ms, {:.1} samples/s, peak RSS {:.0} MB",
-                    r.config, r.batch_size, r.threads, r.step_median_ms, r.step_min_ms, r.step_p90_ms, r.first_step_ms, r.samples_per_s, r.peak_rss_mb
+                    r.config,
+                    r.batch_size,
+                    r.threads,
+                    r.step_median_ms,
+                    r.step_min_ms,
+                    r.step_p90_ms,
+                    r.first_step_ms,
+                    r.samples_per_s,
+                    r.peak_rss_mb
                 );
             }
             Ok(())
@@ -199,17 +213,18 @@ fn run(a: RunArgs) -> Result<()> {
     } else {
         println!(
             "{} at step {}: last loss {:.4}; checkpoint {}",
-            if out.interrupted { "interrupted" } else { "done" },
+            if out.interrupted {
+                "interrupted"
+            } else {
+                "done"
+            },
             out.steps_done,
             out.last_loss,
             out.last_checkpoint.display()
         );
     }
     if out.interrupted {
-        eprintln!(
-            "resume with: act-train --resume {}",
-            out.run_dir.display()
-        );
+        eprintln!("resume with: act-train --resume {}", out.run_dir.display());
         std::process::exit(130);
     }
     Ok(())
