@@ -506,3 +506,33 @@ fn scalars(l: &act_model::loss::ActLoss) -> Vec<f64> {
         .try_to_vec::<f64>()
         .unwrap_or_default()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_split_is_seeded_disjoint_and_complete() {
+        let (t, v) = split_episodes(10, 0.2, 1000);
+        assert_eq!((t.len(), v.len()), (8, 2));
+        let mut all: Vec<usize> = t.iter().chain(&v).copied().collect();
+        all.sort_unstable();
+        assert_eq!(all, (0..10).collect::<Vec<_>>());
+        assert_eq!(split_episodes(10, 0.2, 1000), (t, v));
+        assert_ne!(
+            split_episodes(10, 0.2, 1).1,
+            split_episodes(10, 0.2, 1000).1
+        );
+        // At least one held out when asked for any; never all of them.
+        assert_eq!(split_episodes(3, 0.01, 0).1.len(), 1);
+        assert_eq!(split_episodes(2, 0.9, 0).0.len(), 1);
+        assert_eq!(split_episodes(5, 0.0, 0).1.len(), 0);
+    }
+
+    #[test]
+    fn step_seeds_differ_by_step_and_seed() {
+        let s: std::collections::BTreeSet<u64> = (0..1000).map(|i| step_seed(1000, i)).collect();
+        assert_eq!(s.len(), 1000);
+        assert_ne!(step_seed(1, 5), step_seed(2, 5));
+    }
+}
