@@ -23,6 +23,8 @@ pub struct RolloutConfig {
     pub seed: u64,
     /// Temporal ensembling coefficient (one step per prediction); the action queue when None.
     pub ensemble: Option<f64>,
+    /// Actions executed from each chunk with the queue (the checkpoint's n_action_steps when None).
+    pub n_action_steps: Option<usize>,
     /// Steps per episode (LeRobot's ALOHA evaluation runs 400).
     pub max_steps: usize,
     /// Videos of the first `videos` episodes, from `video_camera` at `video_size`.
@@ -52,6 +54,7 @@ pub struct RolloutReport {
     pub episodes: Vec<EpisodeResult>,
     pub task: Task,
     pub ensemble: Option<f64>,
+    pub n_action_steps: usize,
     /// Median time of one `select_action` call, ms.
     pub policy_step_median_ms: f64,
     pub videos: Vec<PathBuf>,
@@ -107,6 +110,9 @@ pub fn rollout(
     progress: Option<&indicatif::ProgressBar>,
 ) -> Result<RolloutReport, EvalError> {
     policy.set_temporal_ensemble(cfg.ensemble);
+    if let (Some(n), None) = (cfg.n_action_steps, cfg.ensemble) {
+        policy.set_n_action_steps(n)?;
+    }
     let (cameras, size) = policy_cameras(policy)?;
     let dim = cfg.task.env_state_dim();
     if let Some(d) = policy.config.features.env_state_dim.filter(|d| *d != dim) {
@@ -204,6 +210,7 @@ pub fn rollout(
         episodes: results,
         task: cfg.task,
         ensemble: cfg.ensemble,
+        n_action_steps: policy.config.n_action_steps,
         policy_step_median_ms: step_ms.get(step_ms.len() / 2).copied().unwrap_or(0.0),
         videos,
     };
@@ -225,7 +232,7 @@ pub fn plot_summary(r: &RolloutReport, out: &Path) -> Result<(), EvalError> {
     let (left, right) = root.split_horizontally(400);
     let mode = match r.ensemble {
         Some(c) => format!("temporal ensembling {c}"),
-        None => "action queue".into(),
+        None => format!("action queue, {} steps a chunk", r.n_action_steps),
     };
     let mut c = ChartBuilder::on(&left)
         .caption(

@@ -62,6 +62,7 @@ fn record_train_rollout() {
             episodes: 2,
             seed: 1000,
             ensemble: Some(0.01),
+            n_action_steps: None,
             max_steps: 40,
             videos: 1,
             video_camera: "top".into(),

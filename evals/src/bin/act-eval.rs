@@ -116,6 +116,10 @@ enum Command {
         /// Temporal ensembling coefficient (e.g. 0.01); the action queue when absent.
         #[arg(long)]
         ensemble: Option<f64>,
+        /// With the action queue: actions executed from each chunk before predicting again
+        /// (default: the checkpoint's n_action_steps).
+        #[arg(long, conflicts_with = "ensemble")]
+        n_action_steps: Option<usize>,
         /// Videos of the first K episodes.
         #[arg(long, default_value_t = 0)]
         videos: usize,
@@ -221,6 +225,7 @@ fn main() -> Result<()> {
             episodes,
             seed,
             ensemble,
+            n_action_steps,
             videos,
             video_size,
             max_steps,
@@ -236,6 +241,7 @@ fn main() -> Result<()> {
                 episodes,
                 seed,
                 ensemble,
+                n_action_steps,
                 max_steps,
                 videos,
                 video_camera: "top".into(),
