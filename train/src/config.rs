@@ -46,6 +46,11 @@ pub struct DatasetConfig {
     /// Share of episodes held out for the validation loss, drawn with the seed.
     #[serde(default)]
     pub val_fraction: f64,
+    /// A floor on the standard deviations of state, environment state and action (the original
+    /// ACT clips them at 0.01; LeRobot does not: 0). The floored values are what the checkpoint
+    /// stores, so inference normalizes the same way.
+    #[serde(default)]
+    pub min_std: f64,
     /// Where decoded frames are cached (default ~/.cache/act-rs/frames).
     pub cache_dir: Option<PathBuf>,
 }
@@ -197,6 +202,12 @@ impl TrainConfig {
             return Err(format!(
                 "training.betas = {:?}: each must be in [0, 1)",
                 t.betas
+            ));
+        }
+        if !self.dataset.min_std.is_finite() || self.dataset.min_std < 0.0 {
+            return Err(format!(
+                "dataset.min_std = {}: expected a finite value >= 0",
+                self.dataset.min_std
             ));
         }
         if !(0.0..1.0).contains(&self.dataset.val_fraction) {

@@ -121,7 +121,9 @@ impl PolicyFeatures {
         .into_iter()
         .flatten()
         {
-            let s = get(key)?;
+            let mut s = get(key)?;
+            let floor = cfg.min_std as f32;
+            s.std.iter_mut().for_each(|x| *x = x.max(floor));
             let dim = ds.numeric[key].dim;
             if s.mean.len() != dim || s.std.len() != dim {
                 return Err(TrainError::Invalid(format!(
@@ -213,5 +215,48 @@ impl PolicyFeatures {
             action: Some(batch.take_float::<3>(ACTION, device)?),
             action_is_pad: Some(batch.bool::<2>(ACTION_IS_PAD, device)?),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dataset_config(min_std: f64) -> DatasetConfig {
+        DatasetConfig {
+            path: "unused".into(),
+            cameras: None,
+            image_size: None,
+            use_state: true,
+            use_env_state: true,
+            use_imagenet_stats: true,
+            val_fraction: 0.0,
+            min_std,
+            cache_dir: None,
+        }
+    }
+
+    #[test]
+    fn features_and_the_std_floor() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("reach");
+        act_data::synthetic::write_reach_dataset(&root, 2, 20).unwrap();
+        let ds = LeRobotDataset::open(&root).unwrap();
+        let f = PolicyFeatures::from_dataset(&ds, &dataset_config(0.0)).unwrap();
+        assert_eq!(
+            (f.act.state_dim, f.act.env_state_dim, f.act.action_dim),
+            (Some(14), Some(7), 14)
+        );
+        // The object pose's z and quaternion are constant: std 0, left as LeRobot leaves it.
+        assert!(f.stats[ENV_STATE].std.contains(&0.0));
+        let g = PolicyFeatures::from_dataset(&ds, &dataset_config(0.01)).unwrap();
+        assert!(g.stats[ENV_STATE].std.iter().all(|&s| s >= 0.01));
+        assert!(g.stats[ACTION].std.iter().all(|&s| s >= 0.01));
+        let mut c = dataset_config(0.0);
+        c.use_env_state = false;
+        let e = PolicyFeatures::from_dataset(&ds, &c)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("camera") && e.contains(ENV_STATE), "{e}");
     }
 }
