@@ -55,6 +55,7 @@ fi
 
 # 3. Evaluation: 50 seeded episodes (seeds 1000-1049, as LeRobot and the original ACT).
 ckpt=$train/checkpoints/last
+mkdir -p "$out/eval" "$out/eval_ensemble"
 stamp "evaluating: action queue"
 "$bin/act-eval" rollout --checkpoint "$ckpt" --task transfer_cube --episodes 50 --seed 1000 \
     --videos 3 --out "$out/eval" --json | tail -1 > "$out/eval/result.json"

@@ -46,7 +46,7 @@ pub fn write_reach_dataset(dir: &Path, episodes: usize, len: usize) -> crate::Re
         let mut action = Vec::with_capacity(len * 14);
         let mut state = Vec::with_capacity(len * 14);
         for t in 0..len {
-            let s = (t as f32 / (len - 1) as f32).min(1.0);
+            let s = (t as f32 / len.saturating_sub(1).max(1) as f32).min(1.0);
             let smooth = s * s * (3.0 - 2.0 * s);
             for g in &goal {
                 action.push(g * smooth);
