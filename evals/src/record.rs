@@ -7,6 +7,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use act_data::aloha::{ALOHA_FPS, ALOHA_MOTORS};
 use act_data::writer::{DatasetWriter, EpisodeData, WriterConfig};
 use act_data::{Dtype, Feature};
 use serde::Serialize;
@@ -18,24 +19,6 @@ use crate::sim::{Mode, Quality, Reset, Sim, Task};
 pub const STATE: &str = "observation.state";
 pub const ENV_STATE: &str = "observation.environment_state";
 pub const ACTION: &str = "action";
-
-/// ALOHA's 14 joints, the names LeRobot's ALOHA datasets give `observation.state` and `action`.
-pub const JOINT_NAMES: [&str; 14] = [
-    "left_waist",
-    "left_shoulder",
-    "left_elbow",
-    "left_forearm_roll",
-    "left_wrist_angle",
-    "left_wrist_rotate",
-    "left_gripper",
-    "right_waist",
-    "right_shoulder",
-    "right_elbow",
-    "right_forearm_roll",
-    "right_wrist_angle",
-    "right_wrist_rotate",
-    "right_gripper",
-];
 
 #[derive(Debug, Clone)]
 pub struct RecordConfig {
@@ -176,7 +159,7 @@ pub fn demonstrate(sim: &mut Sim, cfg: &RecordConfig, seed: u64) -> Result<Demo,
 fn features(cfg: &RecordConfig) -> indexmap::IndexMap<String, Feature> {
     let mut f = indexmap::IndexMap::new();
     let mut state = Feature::new(Dtype::Float32, &[14]);
-    state.names = serde_json::json!(JOINT_NAMES);
+    state.names = serde_json::json!(ALOHA_MOTORS);
     f.insert(STATE.to_string(), state.clone());
     let d = cfg.task.env_state_dim();
     f.insert(ENV_STATE.to_string(), Feature::new(Dtype::Float32, &[d]));
@@ -196,7 +179,7 @@ pub fn record(
     cfg: &RecordConfig,
     progress: Option<&indicatif::ProgressBar>,
 ) -> Result<RecordReport, EvalError> {
-    let mut wc = WriterConfig::new(50.0, features(cfg));
+    let mut wc = WriterConfig::new(ALOHA_FPS, features(cfg));
     wc.robot_type = Some("aloha".into());
     let mut writer = DatasetWriter::create(&cfg.out, wc)?;
     let mut results = Vec::new();

@@ -47,3 +47,22 @@ pub fn peak_rss_mb() -> f64 {
         })
         .map_or(0.0, |kb| kb / 1024.0)
 }
+
+/// The compute device by name: `cpu` (burn Flex) or `wgpu` (when built with the `wgpu` feature).
+/// Every binary's `--device` goes through here.
+pub fn device(name: &str) -> Result<burn::tensor::Device, ModelError> {
+    match name {
+        "cpu" => Ok(burn::tensor::Device::flex()),
+        #[cfg(feature = "wgpu")]
+        "wgpu" => Ok(burn::tensor::Device::wgpu(
+            burn::tensor::DeviceKind::DefaultDevice,
+        )),
+        #[cfg(not(feature = "wgpu"))]
+        "wgpu" => Err(ModelError::Config(
+            "this binary was built without the `wgpu` feature (cargo build --features wgpu)".into(),
+        )),
+        other => Err(ModelError::Config(format!(
+            "device `{other}`: expected cpu or wgpu"
+        ))),
+    }
+}

@@ -54,15 +54,10 @@ pub struct Outcome {
 
 /// The run's device: Flex on the CPU, or wgpu when built with the `wgpu` feature.
 pub fn device(kind: DeviceKind) -> Result<Device, TrainError> {
-    match kind {
-        DeviceKind::Cpu => Ok(Device::flex()),
-        #[cfg(feature = "wgpu")]
-        DeviceKind::Wgpu => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
-        #[cfg(not(feature = "wgpu"))]
-        DeviceKind::Wgpu => Err(TrainError::Invalid(
-            "device.kind = \"wgpu\", but this act-train was built without the `wgpu` feature (cargo build -p act-train --features wgpu)".into(),
-        )),
-    }
+    Ok(act_model::device(match kind {
+        DeviceKind::Cpu => "cpu",
+        DeviceKind::Wgpu => "wgpu",
+    })?)
 }
 
 /// Mixed into the seed of validation passes, so they draw other noise than training steps.

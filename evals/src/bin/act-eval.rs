@@ -154,13 +154,10 @@ fn parse_size(s: &str) -> Result<(usize, usize), String> {
 }
 
 fn device(d: DeviceArg) -> Result<Device> {
-    match d {
-        DeviceArg::Cpu => Ok(Device::flex()),
-        #[cfg(feature = "wgpu")]
-        DeviceArg::Wgpu => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
-        #[cfg(not(feature = "wgpu"))]
-        DeviceArg::Wgpu => bail!("this act-eval was built without the `wgpu` feature"),
-    }
+    Ok(act_model::device(match d {
+        DeviceArg::Cpu => "cpu",
+        DeviceArg::Wgpu => "wgpu",
+    })?)
 }
 
 fn main() -> Result<()> {

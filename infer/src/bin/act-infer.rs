@@ -3,8 +3,6 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-#[cfg(not(feature = "wgpu"))]
-use anyhow::bail;
 use anyhow::{Context, Result};
 use burn::tensor::Device;
 use clap::{Parser, Subcommand, ValueEnum};
@@ -79,15 +77,10 @@ enum Command {
 }
 
 fn device(d: DeviceArg) -> Result<Device> {
-    match d {
-        DeviceArg::Cpu => Ok(Device::flex()),
-        #[cfg(feature = "wgpu")]
-        DeviceArg::Wgpu => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
-        #[cfg(not(feature = "wgpu"))]
-        DeviceArg::Wgpu => bail!(
-            "this act-infer was built without the `wgpu` feature: cargo build -p act-infer --features wgpu"
-        ),
-    }
+    Ok(act_model::device(match d {
+        DeviceArg::Cpu => "cpu",
+        DeviceArg::Wgpu => "wgpu",
+    })?)
 }
 
 fn preset(
