@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use act_model::{ActConfig, ActFeatures, Activation};
 use serde_json::Value;
 
-use crate::normalize::{Affine, Mode, normalizer, read_stats, unnormalizer};
+use crate::normalize::{Affine, Mode, normalizer, parse_mode, read_stats, unnormalizer};
 use crate::{InferError, ckpt_err};
 
 pub const STATE: &str = "observation.state";
@@ -110,6 +110,12 @@ pub fn read_config(path: &Path) -> Result<(ActConfig, CameraShapes), InferError>
         "glu" => Activation::Glu,
         other => return Err(ckpt_err(path, format!("feedforward_activation `{other}`"))),
     };
+    if let Some(m) = v.get("normalization_mapping").and_then(Value::as_object) {
+        c.normalization_mapping = m
+            .iter()
+            .map(|(t, mode)| Ok((t.clone(), parse_mode(mode.as_str().unwrap_or(""), path)?)))
+            .collect::<Result<_, InferError>>()?;
+    }
     if u("n_obs_steps", 1) != 1 {
         return Err(ckpt_err(path, "ACT supports n_obs_steps = 1 only"));
     }
@@ -175,7 +181,7 @@ fn modes(cfg: &Value, path: &Path) -> Result<BTreeMap<String, (Mode, usize)>, In
     for (k, f) in feats {
         let ty = f.get("type").and_then(Value::as_str).unwrap_or("");
         let mode = match map.get(ty).and_then(Value::as_str) {
-            Some(m) => Mode::parse(m, path)?,
+            Some(m) => parse_mode(m, path)?,
             None => Mode::Identity,
         };
         let dim = if ty == "VISUAL" {

@@ -8,58 +8,19 @@ use std::path::Path;
 
 use crate::{InferError, ckpt_err};
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Mode {
-    Identity,
-    MeanStd,
-    MinMax,
-}
+use act_model::normalize::StatsRef;
+pub use act_model::normalize::{Affine, NormMode as Mode};
 
-impl Mode {
-    pub fn parse(s: &str, path: &Path) -> Result<Self, InferError> {
-        match s {
-            "IDENTITY" => Ok(Mode::Identity),
-            "MEAN_STD" => Ok(Mode::MeanStd),
-            "MIN_MAX" => Ok(Mode::MinMax),
-            other => Err(ckpt_err(
-                path,
-                format!(
-                    "normalization mode `{other}` is not supported (MEAN_STD, MIN_MAX, IDENTITY)"
-                ),
-            )),
-        }
-    }
-}
-
-/// One feature's transform: `y = x * scale + shift` elementwise (channel-wise for images).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Affine {
-    pub scale: Vec<f32>,
-    pub shift: Vec<f32>,
-}
-
-impl Affine {
-    pub fn identity(dim: usize) -> Self {
-        Self {
-            scale: vec![1.0; dim],
-            shift: vec![0.0; dim],
-        }
-    }
-
-    pub fn apply(&self, x: &mut [f32]) {
-        let n = self.scale.len();
-        for (i, v) in x.iter_mut().enumerate() {
-            *v = *v * self.scale[i % n] + self.shift[i % n];
-        }
-    }
-
-    /// Channel-wise over CHW images (one, or a batch of them back to back).
-    pub fn apply_chw(&self, x: &mut [f32], plane: usize) {
-        let n = self.scale.len();
-        for (c, chunk) in x.chunks_mut(plane).enumerate() {
-            let (s, b) = (self.scale[c % n], self.shift[c % n]);
-            chunk.iter_mut().for_each(|v| *v = *v * s + b);
-        }
+/// A processor config's mode name.
+pub fn parse_mode(s: &str, path: &Path) -> Result<Mode, InferError> {
+    match s {
+        "IDENTITY" => Ok(Mode::Identity),
+        "MEAN_STD" => Ok(Mode::MeanStd),
+        "MIN_MAX" => Ok(Mode::MinMax),
+        other => Err(ckpt_err(
+            path,
+            format!("normalization mode `{other}` is not supported (MEAN_STD, MIN_MAX, IDENTITY)"),
+        )),
     }
 }
 
@@ -97,12 +58,28 @@ fn stat<'a>(
     Ok(v)
 }
 
-/// `max - min`, with a zero range replaced by eps as LeRobot does.
-fn min_max_range(lo: &[f32], hi: &[f32], eps: f32) -> Vec<f32> {
-    lo.iter()
-        .zip(hi)
-        .map(|(l, h)| if h - l == 0.0 { eps } else { h - l })
-        .collect()
+/// The statistics `mode` needs, each checked for presence and length.
+fn stats_for<'a>(
+    stats: &'a BTreeMap<String, Vec<f32>>,
+    key: &str,
+    mode: Mode,
+    dim: usize,
+    path: &Path,
+) -> Result<StatsRef<'a>, InferError> {
+    let get = |name: &str| stat(stats, key, name, mode, dim, path).map(Vec::as_slice);
+    let (mut mean, mut std, mut min, mut max): (&[f32], &[f32], &[f32], &[f32]) =
+        (&[], &[], &[], &[]);
+    match mode {
+        Mode::Identity => {}
+        Mode::MeanStd => (mean, std) = (get("mean")?, get("std")?),
+        Mode::MinMax => (min, max) = (get("min")?, get("max")?),
+    }
+    Ok(StatsRef {
+        mean,
+        std,
+        min,
+        max,
+    })
 }
 
 /// The forward (normalize) transform of `key`, from its stats.
@@ -114,27 +91,11 @@ pub fn normalizer(
     dim: usize,
     path: &Path,
 ) -> Result<Affine, InferError> {
-    let get = |name: &str| stat(stats, key, name, mode, dim, path);
-    Ok(match mode {
-        Mode::Identity => Affine::identity(dim),
-        Mode::MeanStd => {
-            let (mean, std) = (get("mean")?, get("std")?);
-            let scale: Vec<f32> = std.iter().map(|s| 1.0 / (s + eps)).collect();
-            let shift = mean.iter().zip(&scale).map(|(m, s)| -m * s).collect();
-            Affine { scale, shift }
-        }
-        Mode::MinMax => {
-            let (lo, hi) = (get("min")?, get("max")?);
-            let range = min_max_range(lo, hi, eps);
-            let scale: Vec<f32> = range.iter().map(|r| 2.0 / r).collect();
-            let shift = lo.iter().zip(&scale).map(|(l, s)| -l * s - 1.0).collect();
-            Affine { scale, shift }
-        }
-    })
+    let s = stats_for(stats, key, mode, dim, path)?;
+    Ok(Affine::normalize(mode, s, eps, dim))
 }
 
-/// The inverse (unnormalize) transform of `key`: MEAN_STD `x * std + mean`, MIN_MAX
-/// `(x + 1) / 2 * range + min`.
+/// The inverse (unnormalize) transform of `key`.
 pub fn unnormalizer(
     stats: &BTreeMap<String, Vec<f32>>,
     key: &str,
@@ -143,37 +104,6 @@ pub fn unnormalizer(
     dim: usize,
     path: &Path,
 ) -> Result<Affine, InferError> {
-    let get = |name: &str| stat(stats, key, name, mode, dim, path);
-    Ok(match mode {
-        Mode::Identity => Affine::identity(dim),
-        Mode::MeanStd => Affine {
-            scale: get("std")?.clone(),
-            shift: get("mean")?.clone(),
-        },
-        Mode::MinMax => {
-            let (lo, hi) = (get("min")?, get("max")?);
-            let range = min_max_range(lo, hi, eps);
-            Affine {
-                scale: range.iter().map(|r| r / 2.0).collect(),
-                shift: lo.iter().zip(&range).map(|(l, r)| l + r / 2.0).collect(),
-            }
-        }
-    })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn apply_chw_covers_a_batch_of_images() {
-        let a = Affine {
-            scale: vec![1.0, 2.0, 3.0],
-            shift: vec![0.0; 3],
-        };
-        // Two 1x2 RGB images back to back, planes of 2.
-        let mut x = vec![1.0; 12];
-        a.apply_chw(&mut x, 2);
-        assert_eq!(x, [1., 1., 2., 2., 3., 3., 1., 1., 2., 2., 3., 3.]);
-    }
+    let s = stats_for(stats, key, mode, dim, path)?;
+    Ok(Affine::unnormalize(mode, s, eps, dim))
 }

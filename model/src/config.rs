@@ -1,9 +1,12 @@
 //! `ActConfig`: LeRobot's ACT configuration, field for field (configuration_act.py), plus the
 //! input and output features the network is built for.
 
+use std::collections::BTreeMap;
+
 use serde::{Deserialize, Serialize};
 
 use crate::ModelError;
+use crate::normalize::{NormMode, default_mapping};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -60,6 +63,10 @@ pub struct ActConfig {
     pub dropout: f64,
     #[serde(default = "d::kl_weight")]
     pub kl_weight: f64,
+    /// Per feature type (`VISUAL`, `STATE`, `ENV`, `ACTION`), how the policy normalizes it; a type
+    /// left out is not normalized. LeRobot's default leaves out `ENV`.
+    #[serde(default = "default_mapping")]
+    pub normalization_mapping: BTreeMap<String, NormMode>,
     pub features: ActFeatures,
 }
 
@@ -131,6 +138,7 @@ impl ActConfig {
             temporal_ensemble_coeff: None,
             dropout: d::dropout(),
             kl_weight: d::kl_weight(),
+            normalization_mapping: default_mapping(),
             features,
         }
     }
@@ -165,6 +173,15 @@ impl ActConfig {
         if self.replace_final_stride_with_dilation {
             // torchvision's BasicBlock raises on dilation > 1, so LeRobot fails the same way.
             return bad("replace_final_stride_with_dilation needs a dilated layer4, which ResNet-18's BasicBlock does not support (torchvision raises too)".into());
+        }
+        if let Some(t) = self
+            .normalization_mapping
+            .keys()
+            .find(|t| !["VISUAL", "STATE", "ENV", "ACTION"].contains(&t.as_str()))
+        {
+            return bad(format!(
+                "normalization_mapping: unknown feature type `{t}` (VISUAL, STATE, ENV, ACTION)"
+            ));
         }
         Ok(())
     }

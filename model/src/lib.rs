@@ -7,6 +7,7 @@
 //! - [`transformer`]: DETR-style encoder/decoder layers (position into queries and keys only).
 //! - [`cvae`]: the CVAE encoder (training only).
 //! - [`act::Act`]: the whole network; [`loss::act_loss`]: masked L1 + KL.
+//! - [`normalize`]: LeRobot's feature normalization, for training and the runtime alike.
 //! - [`weights`]: `model.safetensors` in LeRobot's names, both ways.
 
 pub mod act;
@@ -14,6 +15,7 @@ pub mod backbone;
 pub mod config;
 pub mod cvae;
 pub mod loss;
+pub mod normalize;
 pub mod position;
 pub mod transformer;
 pub mod weights;

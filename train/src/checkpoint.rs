@@ -29,6 +29,7 @@ use crate::TrainError;
 use crate::config::TrainConfig;
 use crate::inputs::{ACTION, ENV_STATE, PolicyFeatures, STATE};
 use crate::optim::AdamW;
+use act_model::normalize::feature_type;
 
 pub const PREPROCESSOR_STATE: &str = "policy_preprocessor_step_3_normalizer_processor.safetensors";
 pub const POSTPROCESSOR_STATE: &str =
@@ -69,15 +70,6 @@ fn write_json(path: &Path, v: &Value) -> Result<(), TrainError> {
     std::fs::write(path, text).map_err(io(path))
 }
 
-fn feature_type(key: &str) -> &'static str {
-    match key {
-        STATE => "STATE",
-        ENV_STATE => "ENV",
-        ACTION => "ACTION",
-        _ => "VISUAL",
-    }
-}
-
 /// LeRobot's ACT config.json for this policy.
 pub fn lerobot_config(c: &ActConfig, f: &PolicyFeatures, t: &TrainConfig) -> Value {
     let mut inputs = serde_json::Map::new();
@@ -112,7 +104,7 @@ pub fn lerobot_config(c: &ActConfig, f: &PolicyFeatures, t: &TrainConfig) -> Val
         "pretrained_revision": null,
         "chunk_size": c.chunk_size,
         "n_action_steps": c.n_action_steps,
-        "normalization_mapping": {"VISUAL": "MEAN_STD", "STATE": "MEAN_STD", "ACTION": "MEAN_STD"},
+        "normalization_mapping": c.normalization_mapping,
         "vision_backbone": "resnet18",
         // The trained backbone is in model.safetensors; LeRobot must not fetch ImageNet weights.
         "pretrained_backbone_weights": null,
@@ -168,7 +160,7 @@ fn stats_tensors(f: &PolicyFeatures) -> Named {
 
 /// LeRobot's processor files: the normalizer (inputs and action) and the unnormalizer (action).
 pub fn write_processors(dir: &Path, f: &PolicyFeatures) -> Result<(), TrainError> {
-    let norm_map = json!({"VISUAL": "MEAN_STD", "STATE": "MEAN_STD", "ACTION": "MEAN_STD"});
+    let norm_map = &f.norm_map;
     let mut input_keys: Vec<&String> = f.stats.keys().filter(|k| *k != ACTION).collect();
     // LeRobot lists state, env state, then cameras; the order is informational.
     input_keys.sort_by_key(|k| (feature_type(k) == "VISUAL", k.to_string()));

@@ -2,8 +2,10 @@
 //! `[output]`, single keys overridden with `--set section.key=value`. Every section refuses keys it
 //! does not know, and the error names the key and the file.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use act_model::normalize::{NormMode, default_mapping};
 use act_model::{ActConfig, ActFeatures};
 use serde::{Deserialize, Serialize};
 
@@ -243,6 +245,18 @@ impl TrainConfig {
             .map_err(|e: toml::de::Error| format!("[policy]: {e}"))?;
         c.validate().map_err(|e| e.to_string())?;
         Ok(c)
+    }
+
+    /// `policy.normalization_mapping`, or ACT's default (which leaves the environment state
+    /// unnormalized) when absent. As in LeRobot, a given mapping replaces the default whole.
+    pub fn normalization_mapping(&self) -> Result<BTreeMap<String, NormMode>, String> {
+        match self.policy.get("normalization_mapping") {
+            None => Ok(default_mapping()),
+            Some(v) => v
+                .clone()
+                .try_into()
+                .map_err(|e: toml::de::Error| format!("[policy] normalization_mapping: {e}")),
+        }
     }
 
     /// `policy.pretrained_backbone_weights`: torchvision's ResNet-18 file, `~` expanded.

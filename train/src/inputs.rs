@@ -1,21 +1,21 @@
 //! From a dataset batch to the model's input: which features the policy reads, their statistics,
-//! and LeRobot's MEAN_STD normalization `(x - mean) / (std + 1e-8)` of state, environment state,
-//! action and camera images (ImageNet's mean and std for images by default, as LeRobot trains).
+//! and their normalization, by LeRobot's rules (act_model::normalize): each feature type's mode
+//! from `policy.normalization_mapping`, a type it leaves out passed through (ENV under ACT's
+//! default), ImageNet's mean and std for images by default, as LeRobot trains.
 
 use std::collections::BTreeMap;
 
 use act_data::LeRobotDataset;
 use act_data::batch::Batch;
 use act_data::sample::HostData;
+use act_model::normalize::{Affine, NormMode, StatsRef, feature_type, mode_of};
 use act_model::{ActFeatures, ActInput};
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::TrainError;
 use crate::config::DatasetConfig;
 
-pub const STATE: &str = "observation.state";
-pub const ENV_STATE: &str = "observation.environment_state";
-pub const ACTION: &str = "action";
+pub use act_model::normalize::{ACTION, ENV_STATE, STATE};
 pub const ACTION_IS_PAD: &str = "action_is_pad";
 /// LeRobot's normalizer epsilon.
 pub const EPS: f32 = 1e-8;
@@ -41,10 +41,18 @@ pub struct PolicyFeatures {
     pub cameras: Vec<(String, [usize; 3])>,
     /// By feature key (state, env state, cameras, action).
     pub stats: BTreeMap<String, Stat>,
+    /// `policy.normalization_mapping`: the mode of each feature type.
+    pub norm_map: BTreeMap<String, NormMode>,
+    /// The normalizer of each feature key, from `stats` under `norm_map`.
+    pub norms: BTreeMap<String, Affine>,
 }
 
 impl PolicyFeatures {
-    pub fn from_dataset(ds: &LeRobotDataset, cfg: &DatasetConfig) -> Result<Self, TrainError> {
+    pub fn from_dataset(
+        ds: &LeRobotDataset,
+        cfg: &DatasetConfig,
+        norm_map: &BTreeMap<String, NormMode>,
+    ) -> Result<Self, TrainError> {
         let stats_path = ds.root.join("meta/stats.json");
         let ds_stats = ds.stats.as_ref().ok_or_else(|| {
             TrainError::Invalid(format!(
@@ -156,10 +164,33 @@ impl PolicyFeatures {
             cameras: cameras.iter().map(|(k, _)| k.clone()).collect(),
             action_dim,
         };
+        let mut norms = BTreeMap::new();
+        for (key, s) in &stats {
+            let mode = mode_of(norm_map, key);
+            if mode == NormMode::Identity {
+                let t = feature_type(key);
+                tracing::warn!(
+                    "`{key}` ({t}) is not normalized: policy.normalization_mapping names no {t} \
+                     (LeRobot's ACT default); add {t} = \"MEAN_STD\" to normalize it"
+                );
+            }
+            let view = StatsRef {
+                mean: &s.mean,
+                std: &s.std,
+                min: &s.min,
+                max: &s.max,
+            };
+            norms.insert(
+                key.clone(),
+                Affine::normalize(mode, view, EPS, s.mean.len()),
+            );
+        }
         Ok(Self {
             act,
             cameras,
             stats,
+            norm_map: norm_map.clone(),
+            norms,
         })
     }
 
@@ -167,7 +198,7 @@ impl PolicyFeatures {
     /// (with the action chunk and its padding) on `device`.
     pub fn to_input(&self, mut batch: Batch, device: &Device) -> Result<ActInput, TrainError> {
         for key in [STATE, ENV_STATE, ACTION] {
-            let Some(s) = self.stats.get(key) else {
+            let Some(norm) = self.norms.get(key) else {
                 continue;
             };
             let t = batch
@@ -177,26 +208,26 @@ impl PolicyFeatures {
             let HostData::F32(v) = &mut t.data else {
                 return Err(TrainError::Invalid(format!("`{key}` is not float")));
             };
-            let d = s.mean.len();
             if let Some(p) = v.iter().position(|x| !x.is_finite()) {
                 return Err(TrainError::Invalid(format!(
                     "the batch's `{key}` holds {} (flat index {p})",
                     v[p]
                 )));
             }
-            for (i, x) in v.iter_mut().enumerate() {
-                *x = (*x - s.mean[i % d]) / (s.std[i % d] + EPS);
-            }
+            norm.apply(v);
         }
         let mut images = Vec::with_capacity(self.cameras.len());
         for (key, _) in &self.cameras {
             let img = batch.take_float::<4>(key, device)?;
-            let s = &self.stats[key];
+            let norm = &self.norms[key];
+            if norm.is_identity() {
+                images.push(img);
+                continue;
+            }
             let col = |v: &[f32]| {
                 Tensor::<4>::from_data(TensorData::new(v.to_vec(), [1, 3, 1, 1]), device)
             };
-            let std: Vec<f32> = s.std.iter().map(|x| x + EPS).collect();
-            images.push((img - col(&s.mean)) / col(&std));
+            images.push((img - col(&norm.sub)) * col(&norm.mul) / col(&norm.div) + col(&norm.add));
         }
         let state = self
             .act
@@ -221,6 +252,7 @@ impl PolicyFeatures {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use act_model::normalize::default_mapping;
 
     fn dataset_config(min_std: f64) -> DatasetConfig {
         DatasetConfig {
@@ -242,19 +274,21 @@ mod tests {
         let root = dir.path().join("reach");
         act_data::synthetic::write_reach_dataset(&root, 2, 20).unwrap();
         let ds = LeRobotDataset::open(&root).unwrap();
-        let f = PolicyFeatures::from_dataset(&ds, &dataset_config(0.0)).unwrap();
+        let f =
+            PolicyFeatures::from_dataset(&ds, &dataset_config(0.0), &default_mapping()).unwrap();
         assert_eq!(
             (f.act.state_dim, f.act.env_state_dim, f.act.action_dim),
             (Some(14), Some(7), 14)
         );
         // The object pose's z and quaternion are constant: std 0, left as LeRobot leaves it.
         assert!(f.stats[ENV_STATE].std.contains(&0.0));
-        let g = PolicyFeatures::from_dataset(&ds, &dataset_config(0.01)).unwrap();
+        let g =
+            PolicyFeatures::from_dataset(&ds, &dataset_config(0.01), &default_mapping()).unwrap();
         assert!(g.stats[ENV_STATE].std.iter().all(|&s| s >= 0.01));
         assert!(g.stats[ACTION].std.iter().all(|&s| s >= 0.01));
         let mut c = dataset_config(0.0);
         c.use_env_state = false;
-        let e = PolicyFeatures::from_dataset(&ds, &c)
+        let e = PolicyFeatures::from_dataset(&ds, &c, &default_mapping())
             .unwrap_err()
             .to_string();
         assert!(e.contains("camera") && e.contains(ENV_STATE), "{e}");

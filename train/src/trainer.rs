@@ -150,7 +150,8 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> Result<Outcome, TrainError
     std::fs::create_dir_all(&run_dir).map_err(|e| TrainError::io(&run_dir, e))?;
 
     let ds = Arc::new(LeRobotDataset::open(&cfg.dataset.path)?);
-    let features = PolicyFeatures::from_dataset(&ds, &cfg.dataset)?;
+    let norm_map = cfg.normalization_mapping().map_err(TrainError::Invalid)?;
+    let features = PolicyFeatures::from_dataset(&ds, &cfg.dataset, &norm_map)?;
     let act_cfg = cfg
         .act_config(features.act.clone())
         .map_err(TrainError::Invalid)?;
