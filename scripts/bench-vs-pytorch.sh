@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # act-infer bench beside PyTorch LeRobot on the same machine, in the same run, same preset and
 # threads; prints both and the ratios (act-rs / PyTorch; below 1 means act-rs is faster).
-#   LEROBOT_PY=/tmp/lerobot-venv/bin/python bash scripts/bench-vs-pytorch.sh state-only 2 30
+#   bash scripts/bench-vs-pytorch.sh state-only 2 30   (LEROBOT_PY: the LeRobot venv's python)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 preset=${1:-state-only}; threads=${2:-2}; iters=${3:-20}
-py=${LEROBOT_PY:-/tmp/lerobot-venv/bin/python}
+py=${LEROBOT_PY:-$HOME/.cache/act-rs/lerobot-venv/bin/python}
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/act-rs/target}"
 cargo build -q -p act-infer --bin act-infer
 rs=$("$CARGO_TARGET_DIR/debug/act-infer" bench --preset "$preset" --threads "$threads" --iters "$iters" --json 2>/dev/null)

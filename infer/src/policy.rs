@@ -46,18 +46,15 @@ impl Policy {
         Self::load_with(dir, device, true)
     }
 
-    /// [`Policy::load`], choosing whether to fold the batch norms (for measuring what it buys).
-    pub fn load_with(
-        dir: &Path,
-        device: &Device,
-        fold_batch_norm: bool,
-    ) -> Result<Self, InferError> {
+    /// [`Policy::load`], choosing whether to prepare the network for inference (fold the batch
+    /// norms, precompute the decoder's self-attention; `false` measures what that buys).
+    pub fn load_with(dir: &Path, device: &Device, prepare: bool) -> Result<Self, InferError> {
         let (config, cameras) = read_config(&dir.join("config.json"))?;
         let norm = read_normalization(dir, &config)?;
         let mut model = Act::new(&config, device)?;
         model.load_lerobot(&dir.join("model.safetensors"))?;
-        if fold_batch_norm {
-            model.fold_batch_norm();
+        if prepare {
+            model.prepare_inference();
         }
         Ok(Self::assemble(model, config, cameras, norm, device))
     }
@@ -294,11 +291,11 @@ impl Policy {
         config: ActConfig,
         cameras: CameraShapes,
         device: &Device,
-        fold_batch_norm: bool,
+        prepare: bool,
     ) -> Result<Self, InferError> {
         let mut model = Act::new(&config, device)?;
-        if fold_batch_norm {
-            model.fold_batch_norm();
+        if prepare {
+            model.prepare_inference();
         }
         let f = &config.features;
         let identity = crate::normalize::Affine::identity;

@@ -50,6 +50,11 @@ pub struct Act {
     pub action_head: Linear,
     #[module(skip)]
     pub config: ActConfig,
+    /// The first decoder layer's self-attention block output `(skip, x)`, `[1, chunk, D]` each,
+    /// set by [`Act::prepare_inference`]. The decoder's input is zeros plus learned positions, so
+    /// this block is the same for every observation.
+    #[module(skip)]
+    pub decoder_prefix: Option<(Tensor<3>, Tensor<3>)>,
 }
 
 impl Act {
@@ -79,6 +84,7 @@ impl Act {
             decoder_pos_embed: EmbeddingConfig::new(c.chunk_size, c.dim_model).init(device),
             action_head: LinearConfig::new(c.dim_model, f.action_dim).init(device),
             config: c.clone(),
+            decoder_prefix: None,
         })
     }
 
@@ -88,6 +94,20 @@ impl Act {
         if let Some(b) = &mut self.backbone {
             b.fold_batch_norm();
         }
+    }
+
+    /// Prepares the network for inference: folds the batch norms and computes the first decoder
+    /// layer's self-attention block once (see `decoder_prefix`). Do not train or save a prepared
+    /// network.
+    pub fn prepare_inference(&mut self) {
+        self.fold_batch_norm();
+        self.decoder_prefix = self.decoder.layers.first().map(|l0| {
+            let c = &self.config;
+            let device = self.action_head.weight.device();
+            let queries = Tensor::zeros([1, c.chunk_size, c.dim_model], &device);
+            let query_pos = self.decoder_pos_embed.weight.val().unsqueeze_dim::<3>(0);
+            l0.self_attention_block(queries, &query_pos)
+        });
     }
 
     /// The forward pass. With `train` and `use_vae` and actions given, the VAE encoder gives the
@@ -189,14 +209,23 @@ impl Act {
         let tokens = Tensor::cat(tokens, 1);
         let pos = Tensor::cat(pos, 1);
         let memory = self.encoder.forward(tokens, Some(&pos), None);
-        let queries = Tensor::zeros([batch, c.chunk_size, d], &device);
         let query_pos = self
             .decoder_pos_embed
             .weight
             .val()
             .unsqueeze_dim::<3>(0)
             .expand([batch, c.chunk_size, d]);
-        let out = self.decoder.forward(queries, &memory, &query_pos, &pos);
+        let out = match (&self.decoder_prefix, train) {
+            (Some((skip, x)), false) => {
+                let b = |t: &Tensor<3>| t.clone().expand([batch, c.chunk_size, d]);
+                self.decoder
+                    .forward_from((b(skip), b(x)), &memory, &query_pos, &pos)
+            }
+            _ => {
+                let queries = Tensor::zeros([batch, c.chunk_size, d], &device);
+                self.decoder.forward(queries, &memory, &query_pos, &pos)
+            }
+        };
         Ok(ActOutput {
             actions: self.action_head.forward(out),
             latent: latent_out,

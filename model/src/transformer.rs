@@ -180,13 +180,12 @@ impl DecoderLayer {
         }
     }
 
-    pub fn forward(
+    /// The self-attention block: `(skip, x)` for the cross-attention block.
+    pub fn self_attention_block(
         &self,
         x: Tensor<3>,
-        memory: &Tensor<3>,
         query_pos: &Tensor<3>,
-        memory_pos: &Tensor<3>,
-    ) -> Tensor<3> {
+    ) -> (Tensor<3>, Tensor<3>) {
         let skip = x.clone();
         let x = if self.pre_norm {
             self.norm1.forward(x)
@@ -200,12 +199,23 @@ impl DecoderLayer {
                     .forward(MhaInput::new(qk.clone(), qk, x))
                     .context,
             );
-        let (skip, x) = if self.pre_norm {
+        if self.pre_norm {
             (x.clone(), self.norm2.forward(x))
         } else {
             let x = self.norm1.forward(x);
             (x.clone(), x)
-        };
+        }
+    }
+
+    /// Cross-attention over the memory and the feed-forward block, from the self-attention
+    /// block's `(skip, x)`.
+    pub fn cross_attention_blocks(
+        &self,
+        (skip, x): (Tensor<3>, Tensor<3>),
+        memory: &Tensor<3>,
+        query_pos: &Tensor<3>,
+        memory_pos: &Tensor<3>,
+    ) -> Tensor<3> {
         let q = with_pos(&x, Some(query_pos));
         let k = with_pos(memory, Some(memory_pos));
         let x = skip
@@ -226,6 +236,17 @@ impl DecoderLayer {
         } else {
             self.norm3.forward(x)
         }
+    }
+
+    pub fn forward(
+        &self,
+        x: Tensor<3>,
+        memory: &Tensor<3>,
+        query_pos: &Tensor<3>,
+        memory_pos: &Tensor<3>,
+    ) -> Tensor<3> {
+        let sa = self.self_attention_block(x, query_pos);
+        self.cross_attention_blocks(sa, memory, query_pos, memory_pos)
     }
 }
 
@@ -248,12 +269,32 @@ impl Decoder {
 
     pub fn forward(
         &self,
-        mut x: Tensor<3>,
+        x: Tensor<3>,
         memory: &Tensor<3>,
         query_pos: &Tensor<3>,
         memory_pos: &Tensor<3>,
     ) -> Tensor<3> {
-        for l in &self.layers {
+        match self.layers.first() {
+            None => self.norm.forward(x),
+            Some(l0) => {
+                let first = l0.self_attention_block(x, query_pos);
+                self.forward_from(first, memory, query_pos, memory_pos)
+            }
+        }
+    }
+
+    /// The forward pass from the first layer's self-attention block output
+    /// ([`DecoderLayer::self_attention_block`]), which depends on the decoder input and the query
+    /// positions only. Needs at least one layer.
+    pub fn forward_from(
+        &self,
+        first: (Tensor<3>, Tensor<3>),
+        memory: &Tensor<3>,
+        query_pos: &Tensor<3>,
+        memory_pos: &Tensor<3>,
+    ) -> Tensor<3> {
+        let mut x = self.layers[0].cross_attention_blocks(first, memory, query_pos, memory_pos);
+        for l in &self.layers[1..] {
             x = l.forward(x, memory, query_pos, memory_pos);
         }
         self.norm.forward(x)

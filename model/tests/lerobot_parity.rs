@@ -187,6 +187,15 @@ fn check_case(case: &str) {
         "{case}: reloaded model differs"
     );
 
+    // Prepared for inference (batch norms folded, the decoder's self-attention precomputed).
+    again.prepare_inference();
+    let out3 = again
+        .forward(&input(&io, &cfg, &device, false), false, None)
+        .unwrap();
+    let err = max_abs(&values(out3.actions), io.vals("infer.actions"));
+    eprintln!("{case}: prepared inference max abs err {err:.2e}");
+    assert!(err <= 1e-4, "{case}: prepared actions differ by {err}");
+
     // Training mode on an autodiff device, LeRobot's noise injected.
     let ad = Device::flex().autodiff();
     let (model, io) = load(case, &ad, tmp.path());

@@ -70,9 +70,10 @@ enum Command {
         iters: usize,
         #[arg(long)]
         json: bool,
-        /// Keep the batch norms as separate layers (to measure what folding them buys).
+        /// Run the network as trained: batch norms unfolded, the decoder's constant self-attention
+        /// recomputed every call (to measure what inference preparation buys).
         #[arg(long)]
-        no_fold: bool,
+        no_prepare: bool,
     },
 }
 
@@ -129,7 +130,7 @@ fn main() -> Result<()> {
             threads,
             iters,
             json,
-            no_fold,
+            no_prepare,
         } => {
             let threads = threads
                 .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
@@ -140,20 +141,20 @@ fn main() -> Result<()> {
             let dev = device(d)?;
             let (mut policy, name) = match (checkpoint, config) {
                 (Some(c), _) => (
-                    Policy::load_with(&c, &dev, !no_fold)?,
+                    Policy::load_with(&c, &dev, !no_prepare)?,
                     c.display().to_string(),
                 ),
                 (None, Some(cfg)) => {
                     let (c, cams) = read_config(&cfg)?;
                     (
-                        Policy::random(c, cams, &dev, !no_fold)?,
+                        Policy::random(c, cams, &dev, !no_prepare)?,
                         format!("{} (random weights)", cfg.display()),
                     )
                 }
                 (None, None) => {
                     let (c, cams, name) = preset(p);
                     (
-                        Policy::random(c, cams, &dev, !no_fold)?,
+                        Policy::random(c, cams, &dev, !no_prepare)?,
                         format!("{name}, random weights"),
                     )
                 }
