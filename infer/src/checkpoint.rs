@@ -8,12 +8,10 @@ use std::path::{Path, PathBuf};
 use act_model::{ActConfig, ActFeatures, Activation};
 use serde_json::Value;
 
-use crate::normalize::{Affine, Mode, normalizer, parse_mode, read_stats, unnormalizer};
+use crate::normalize::{Affine, Mode, parse_mode, read_stats, stats_for};
 use crate::{InferError, ckpt_err};
 
-pub const STATE: &str = "observation.state";
-pub const ENV_STATE: &str = "observation.environment_state";
-pub const ACTION: &str = "action";
+pub use act_model::normalize::{ACTION, ENV_STATE, STATE};
 
 fn read_json(path: &Path) -> Result<Value, InferError> {
     let text = std::fs::read_to_string(path).map_err(|e| ckpt_err(path, e.to_string()))?;
@@ -216,7 +214,12 @@ pub fn read_normalization(dir: &Path, config: &ActConfig) -> Result<Normalizatio
         })?;
         inputs.insert(
             key.clone(),
-            normalizer(&stats, &key, mode, eps, dim, &pre_state)?,
+            Affine::normalize(
+                mode,
+                stats_for(&stats, &key, mode, dim, &pre_state)?,
+                eps,
+                dim,
+            ),
         );
     }
     let (post, post_path, post_state) =
@@ -225,13 +228,12 @@ pub fn read_normalization(dir: &Path, config: &ActConfig) -> Result<Normalizatio
     let (mode, dim) = *modes(&post, &post_path)?
         .get(ACTION)
         .ok_or_else(|| ckpt_err(&post_path, "the unnormalizer does not list `action`"))?;
-    let action = unnormalizer(
-        &read_stats(&post_state)?,
-        ACTION,
+    let post_stats = read_stats(&post_state)?;
+    let action = Affine::unnormalize(
         mode,
+        stats_for(&post_stats, ACTION, mode, dim, &post_state)?,
         eps,
         dim,
-        &post_state,
-    )?;
+    );
     Ok(Normalization { inputs, action })
 }

@@ -59,7 +59,7 @@ fn stat<'a>(
 }
 
 /// The statistics `mode` needs, each checked for presence and length.
-fn stats_for<'a>(
+pub fn stats_for<'a>(
     stats: &'a BTreeMap<String, Vec<f32>>,
     key: &str,
     mode: Mode,
@@ -80,30 +80,4 @@ fn stats_for<'a>(
         min,
         max,
     })
-}
-
-/// The forward (normalize) transform of `key`, from its stats.
-pub fn normalizer(
-    stats: &BTreeMap<String, Vec<f32>>,
-    key: &str,
-    mode: Mode,
-    eps: f32,
-    dim: usize,
-    path: &Path,
-) -> Result<Affine, InferError> {
-    let s = stats_for(stats, key, mode, dim, path)?;
-    Ok(Affine::normalize(mode, s, eps, dim))
-}
-
-/// The inverse (unnormalize) transform of `key`.
-pub fn unnormalizer(
-    stats: &BTreeMap<String, Vec<f32>>,
-    key: &str,
-    mode: Mode,
-    eps: f32,
-    dim: usize,
-    path: &Path,
-) -> Result<Affine, InferError> {
-    let s = stats_for(stats, key, mode, dim, path)?;
-    Ok(Affine::unnormalize(mode, s, eps, dim))
 }

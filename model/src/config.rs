@@ -197,9 +197,13 @@ impl ActConfig {
 /// PyTorch counterparts (tests/interop/bench_lerobot_*.py): LeRobot's default ACT with 14-D state
 /// and action and one `top` camera at 480x640 or 96x128, or no camera and a 7-D environment state.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum Preset {
+    /// LeRobot's ALOHA sim defaults: 14-D state and action, one 480x640 camera, dim 512.
     Aloha,
+    /// The same at 96x128.
     Aloha96x128,
+    /// Joint state and environment state, no camera, dim 512.
     StateOnly,
 }
 

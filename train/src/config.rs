@@ -57,6 +57,23 @@ pub struct DatasetConfig {
     pub cache_dir: Option<PathBuf>,
 }
 
+impl DatasetConfig {
+    /// `path` with every other field at its default, as a run file that names only the path.
+    pub fn new(path: impl Into<PathBuf>) -> Self {
+        Self {
+            path: path.into(),
+            cameras: None,
+            image_size: None,
+            use_state: true,
+            use_env_state: true,
+            use_imagenet_stats: true,
+            val_fraction: 0.0,
+            min_std: 0.0,
+            cache_dir: None,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Schedule {

@@ -256,15 +256,8 @@ mod tests {
 
     fn dataset_config(min_std: f64) -> DatasetConfig {
         DatasetConfig {
-            path: "unused".into(),
-            cameras: None,
-            image_size: None,
-            use_state: true,
-            use_env_state: true,
-            use_imagenet_stats: true,
-            val_fraction: 0.0,
             min_std,
-            cache_dir: None,
+            ..DatasetConfig::new("unused")
         }
     }
 

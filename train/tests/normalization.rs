@@ -13,16 +13,9 @@ use act_train::inputs::{ACTION, ENV_STATE, PolicyFeatures, STATE};
 
 fn dataset_config() -> DatasetConfig {
     DatasetConfig {
-        path: "unused".into(),
-        cameras: None,
-        image_size: None,
-        use_state: true,
-        use_env_state: true,
-        use_imagenet_stats: true,
-        val_fraction: 0.0,
         // A floor, so the constant pose dimensions do not divide by eps.
         min_std: 0.01,
-        cache_dir: None,
+        ..DatasetConfig::new("unused")
     }
 }
 
@@ -30,12 +23,16 @@ fn mapping(entries: &[(&str, NormMode)]) -> BTreeMap<String, NormMode> {
     entries.iter().map(|(t, m)| (t.to_string(), *m)).collect()
 }
 
+fn reach_dataset(dir: &std::path::Path) -> act_data::LeRobotDataset {
+    let root = dir.join("reach");
+    act_data::synthetic::write_reach_dataset(&root, 2, 20).unwrap();
+    act_data::LeRobotDataset::open(&root).unwrap()
+}
+
 #[test]
 fn the_checkpoint_declares_the_normalization_training_applied() {
     let dir = tempfile::tempdir().unwrap();
-    let root = dir.path().join("reach");
-    act_data::synthetic::write_reach_dataset(&root, 2, 20).unwrap();
-    let ds = act_data::LeRobotDataset::open(&root).unwrap();
+    let ds = reach_dataset(dir.path());
     let mut env = default_mapping();
     env.insert("ENV".into(), NormMode::MeanStd);
     let mixed = mapping(&[
@@ -68,9 +65,7 @@ fn the_checkpoint_declares_the_normalization_training_applied() {
 #[test]
 fn the_default_mapping_leaves_the_environment_state_raw_as_lerobot_does() {
     let dir = tempfile::tempdir().unwrap();
-    let root = dir.path().join("reach");
-    act_data::synthetic::write_reach_dataset(&root, 2, 20).unwrap();
-    let ds = act_data::LeRobotDataset::open(&root).unwrap();
+    let ds = reach_dataset(dir.path());
     let f = PolicyFeatures::from_dataset(&ds, &dataset_config(), &default_mapping()).unwrap();
     assert_eq!(f.norms[ENV_STATE], Affine::identity(7));
     assert!(!f.norms[STATE].is_identity());

@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 
 use act_infer::Policy;
 use act_infer::checkpoint::read_config;
+use act_model::Preset;
 
 #[derive(Parser)]
 #[command(
@@ -25,16 +26,6 @@ struct Args {
 enum DeviceArg {
     Cpu,
     Wgpu,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
-enum Preset {
-    /// LeRobot's ALOHA sim defaults: 14-D state and action, one 480x640 camera, dim 512.
-    Aloha,
-    /// The same at 96x128.
-    Aloha96x128,
-    /// Joint state and environment state, no camera.
-    StateOnly,
 }
 
 #[derive(Subcommand)]
@@ -91,12 +82,7 @@ fn preset(
     act_infer::checkpoint::CameraShapes,
     String,
 ) {
-    let (c, cams, name) = match p {
-        Preset::Aloha => act_model::Preset::Aloha,
-        Preset::Aloha96x128 => act_model::Preset::Aloha96x128,
-        Preset::StateOnly => act_model::Preset::StateOnly,
-    }
-    .config();
+    let (c, cams, name) = p.config();
     (c, cams, name.to_string())
 }
 

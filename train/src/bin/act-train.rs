@@ -4,6 +4,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use act_model::Preset;
 use act_train::checkpoint;
 use act_train::trainer::RunOptions;
 use act_train::{TrainConfig, train};
@@ -86,16 +87,6 @@ enum Format {
     Lerobot,
 }
 
-#[derive(Clone, Copy, ValueEnum)]
-enum Preset {
-    /// LeRobot's ALOHA sim defaults: 14-D state and action, one 480x640 camera, dim 512.
-    Aloha,
-    /// The same at 96x128.
-    Aloha96x128,
-    /// Joint state and environment state, no camera, dim 512.
-    StateOnly,
-}
-
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -128,12 +119,7 @@ fn main() -> Result<()> {
                     .build_global()
                     .context("setting the thread count")?;
             }
-            let (c, cams, name) = match preset {
-                Preset::Aloha => act_model::Preset::Aloha,
-                Preset::Aloha96x128 => act_model::Preset::Aloha96x128,
-                Preset::StateOnly => act_model::Preset::StateOnly,
-            }
-            .config();
+            let (c, cams, name) = preset.config();
             if steps == 0 || batch_size == 0 {
                 bail!("--steps and --batch-size must be at least 1");
             }
