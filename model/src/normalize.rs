@@ -18,7 +18,7 @@ pub enum NormMode {
     MinMax,
 }
 
-/// LeRobot's feature types: `feature_type` of a key.
+/// The batch keys of the vector features (LeRobot's names).
 pub const STATE: &str = "observation.state";
 pub const ENV_STATE: &str = "observation.environment_state";
 pub const ACTION: &str = "action";
