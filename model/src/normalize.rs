@@ -97,7 +97,7 @@ impl Affine {
                 a.sub = s.mean.to_vec();
                 a.div = s.std.iter().map(|v| v + eps).collect();
             }
-            // (x - min) / range * 2 - 1; (x - min) * 2 / range is the same float.
+            // 2 * (x - min) / range - 1
             NormMode::MinMax => {
                 a.sub = s.min.to_vec();
                 a.mul = vec![2.0; dim];
@@ -108,7 +108,8 @@ impl Affine {
         a
     }
 
-    /// The inverse: MEAN_STD `x * std + mean`, MIN_MAX `(x + 1) / 2 * range + min`.
+    /// The inverse: MEAN_STD `x * std + mean`, MIN_MAX `(x + 1) / 2 * range + min` (computed as
+    /// `(x + 1) * range / 2 + min`: halving is exact, so the same float).
     pub fn unnormalize(mode: NormMode, s: StatsRef<'_>, eps: f32, dim: usize) -> Self {
         let mut a = Self::identity(dim);
         match mode {
