@@ -33,6 +33,17 @@ pub struct Stat {
     pub max: Vec<f32>,
 }
 
+impl Stat {
+    pub fn view(&self) -> StatsRef<'_> {
+        StatsRef {
+            mean: &self.mean,
+            std: &self.std,
+            min: &self.min,
+            max: &self.max,
+        }
+    }
+}
+
 /// What the policy reads and predicts, with the statistics it normalizes by.
 #[derive(Debug, Clone)]
 pub struct PolicyFeatures {
@@ -174,15 +185,9 @@ impl PolicyFeatures {
                      (LeRobot's ACT default); add {t} = \"MEAN_STD\" to normalize it"
                 );
             }
-            let view = StatsRef {
-                mean: &s.mean,
-                std: &s.std,
-                min: &s.min,
-                max: &s.max,
-            };
             norms.insert(
                 key.clone(),
-                Affine::normalize(mode, view, EPS, s.mean.len()),
+                Affine::normalize(mode, s.view(), EPS, s.mean.len()),
             );
         }
         Ok(Self {
