@@ -54,7 +54,7 @@ impl Policy {
         let mut model = Act::new(&config, device)?;
         model.load_lerobot(&dir.join("model.safetensors"))?;
         if prepare {
-            model.prepare_inference();
+            model.prepare_inference()?;
         }
         Ok(Self::assemble(model, config, cameras, norm, device))
     }
@@ -295,7 +295,7 @@ impl Policy {
     ) -> Result<Self, InferError> {
         let mut model = Act::new(&config, device)?;
         if prepare {
-            model.prepare_inference();
+            model.prepare_inference()?;
         }
         let f = &config.features;
         let identity = crate::normalize::Affine::identity;

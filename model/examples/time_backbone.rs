@@ -1,4 +1,5 @@
-//! Times the ResNet-18 trunk alone, and the whole network, on one image (Flex, all cores):
+//! Times the ResNet-18 trunk alone, and the whole network, on one image (Flex, all cores), as
+//! trained, with the batch norms folded, and prepared for inference (our CPU trunk):
 //!
 //!     cargo run -p act-model --example time_backbone -- 480 640
 
@@ -73,8 +74,23 @@ fn main() -> anyhow::Result<()> {
                 .unwrap_or_else(|_| Tensor::zeros([1, 1, 1], &device)),
         )
     });
+    model.prepare_inference()?;
+    let bb_cpu = median(&mut || {
+        let _ = model
+            .cpu_trunk
+            .as_ref()
+            .map(|t| t.forward(x.clone(), &device).map(|(f, _)| f.into_data()));
+    });
+    let full_cpu = median(&mut || {
+        sync(
+            model
+                .forward(&input, false, None)
+                .map(|o| o.actions)
+                .unwrap_or_else(|_| Tensor::zeros([1, 1, 1], &device)),
+        )
+    });
     println!(
-        "{h}x{w}: backbone {bb:.1} ms, whole network {full:.1} ms; batch norm folded: backbone {bb_f:.1} ms, whole {full_f:.1} ms (medians of 7)"
+        "{h}x{w}: backbone {bb:.1} ms, whole network {full:.1} ms; batch norm folded: backbone {bb_f:.1} ms, whole {full_f:.1} ms; prepared (own CPU trunk, with the projection): trunk {bb_cpu:.1} ms, whole {full_cpu:.1} ms (medians of 7)"
     );
     Ok(())
 }

@@ -9,6 +9,7 @@ use burn::tensor::{Bool, Device, Distribution, Tensor};
 use crate::ModelError;
 use crate::backbone::{FEATURE_CHANNELS, ResNet18};
 use crate::config::ActConfig;
+use crate::cpu_trunk::CpuVisionTrunk;
 use crate::cvae::{Latent, VaeEncoder};
 use crate::position::sine_2d;
 use crate::transformer::{Decoder, Encoder};
@@ -55,6 +56,10 @@ pub struct Act {
     /// this block is the same for every observation.
     #[module(skip)]
     pub decoder_prefix: Option<(Tensor<3>, Tensor<3>)>,
+    /// The backbone and image projection packed for our CPU convolution, set by
+    /// [`Act::prepare_inference`] on the Flex device.
+    #[module(skip)]
+    pub cpu_trunk: Option<CpuVisionTrunk>,
 }
 
 impl Act {
@@ -85,6 +90,7 @@ impl Act {
             action_head: LinearConfig::new(c.dim_model, f.action_dim).init(device),
             config: c.clone(),
             decoder_prefix: None,
+            cpu_trunk: None,
         })
     }
 
@@ -96,11 +102,16 @@ impl Act {
         }
     }
 
-    /// Prepares the network for inference: folds the batch norms and computes the first decoder
-    /// layer's self-attention block once (see `decoder_prefix`). Do not train or save a prepared
-    /// network.
-    pub fn prepare_inference(&mut self) {
+    /// Prepares the network for inference: folds the batch norms, computes the first decoder
+    /// layer's self-attention block once (see `decoder_prefix`) and, on the CPU, packs the
+    /// vision trunk for [`crate::cpu_trunk`]. Do not train or save a prepared network.
+    pub fn prepare_inference(&mut self) -> Result<(), ModelError> {
         self.fold_batch_norm();
+        let device = self.action_head.weight.device();
+        self.cpu_trunk = match (&self.backbone, &self.encoder_img_feat_input_proj) {
+            (Some(b), Some(p)) if device == Device::flex() => Some(CpuVisionTrunk::new(b, p)?),
+            _ => None,
+        };
         self.decoder_prefix = self.decoder.layers.first().map(|l0| {
             let c = &self.config;
             let device = self.action_head.weight.device();
@@ -108,6 +119,7 @@ impl Act {
             let query_pos = self.decoder_pos_embed.weight.val().unsqueeze_dim::<3>(0);
             l0.self_attention_block(queries, &query_pos)
         });
+        Ok(())
     }
 
     /// The forward pass. With `train` and `use_vae` and actions given, the VAE encoder gives the
@@ -191,17 +203,23 @@ impl Act {
                 )));
             }
             for img in &input.images {
-                let feat = backbone.forward(img.clone());
-                let [_, _, h, w] = feat.dims();
+                let (feat, [h, w]) = match (&self.cpu_trunk, train) {
+                    (Some(trunk), false) => trunk.forward(img.clone(), &device)?,
+                    _ => {
+                        let feat = backbone.forward(img.clone());
+                        let [_, _, h, w] = feat.dims();
+                        let feat = proj
+                            .forward(feat)
+                            .reshape([batch, d, h * w])
+                            .swap_dims(1, 2);
+                        (feat, [h, w])
+                    }
+                };
                 let cam_pos = sine_2d(d / 2, h, w, &device)
                     .reshape([d, h * w])
                     .swap_dims(0, 1)
                     .unsqueeze_dim::<3>(0)
                     .expand([batch, h * w, d]);
-                let feat = proj
-                    .forward(feat)
-                    .reshape([batch, d, h * w])
-                    .swap_dims(1, 2);
                 tokens.push(feat);
                 pos.push(cam_pos);
             }

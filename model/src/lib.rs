@@ -2,7 +2,8 @@
 //! `modeling_act.py` layer for layer and name for name.
 //!
 //! - [`config::ActConfig`]: LeRobot's config fields and defaults.
-//! - [`backbone`]: ResNet-18 to layer4 with frozen batch norm.
+//! - [`backbone`]: ResNet-18 to layer4 with frozen batch norm; [`cpu_trunk`]: the same for
+//!   inference on our own NHWC convolution.
 //! - [`position`]: the VAE encoder's sinusoid table and the 2-D sine embedding.
 //! - [`transformer`]: DETR-style encoder/decoder layers (position into queries and keys only).
 //! - [`cvae`]: the CVAE encoder (training only).
@@ -13,6 +14,7 @@
 pub mod act;
 pub mod backbone;
 pub mod config;
+pub mod cpu_trunk;
 pub mod cvae;
 pub mod loss;
 pub mod normalize;

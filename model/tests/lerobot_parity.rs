@@ -188,7 +188,12 @@ fn check_case(case: &str) {
     );
 
     // Prepared for inference (batch norms folded, the decoder's self-attention precomputed).
-    again.prepare_inference();
+    again.prepare_inference().unwrap();
+    assert_eq!(
+        again.cpu_trunk.is_some(),
+        !cfg.features.cameras.is_empty(),
+        "{case}: on the CPU a prepared vision model runs our own trunk"
+    );
     let out3 = again
         .forward(&input(&io, &cfg, &device, false), false, None)
         .unwrap();

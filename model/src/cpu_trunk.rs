@@ -1,0 +1,462 @@
+//! The vision path for inference on the CPU: ResNet-18 to layer4 and the 1x1 input projection,
+//! on our own convolution instead of burn Flex's.
+//!
+//! Why: Flex's convolution converts every input to NHWC and every output back to NCHW, flattens
+//! the weights on every call, and adds the bias, the residual and the ReLU as separate passes.
+//! Here the activations stay NHWC from the first convolution to the tokens, the weights are
+//! packed once (`[kh * kw * cin, cout]`, batch norm folded in), each convolution is an im2col
+//! tile and one gemm-crate call per tile, and the bias, the residual and the ReLU are applied to
+//! the tile while it is still in cache. Tiles run on rayon's pool (the one `--threads` sizes).
+//!
+//! The function is the same as [`crate::backbone::ResNet18::forward`] followed by
+//! `encoder_img_feat_input_proj`; only the order of the sums differs (the parity tests hold it
+//! to LeRobot's outputs).
+
+use burn::nn::PaddingConfig2d;
+use burn::nn::conv::Conv2d;
+use burn::tensor::{Device, Tensor, TensorData};
+use rayon::prelude::*;
+
+use crate::ModelError;
+use crate::backbone::{BasicBlock, ResNet18};
+
+/// An NHWC feature map: `n` images of `h x w` pixels with `c` channels, channels innermost.
+#[derive(Debug, Clone)]
+struct FeatureMap {
+    n: usize,
+    h: usize,
+    w: usize,
+    c: usize,
+    data: Vec<f32>,
+}
+
+/// A convolution with its batch norm folded in, weights packed for the gemm: row
+/// `(ky * k + kx) * cin + ci`, column `co`, the order im2col lays out a patch.
+#[derive(Debug, Clone)]
+struct PackedConv {
+    k: usize,
+    stride: usize,
+    pad: usize,
+    cin: usize,
+    cout: usize,
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+/// About how many f32 one im2col tile holds (256 KiB: in L2 with the gemm's packed panels).
+const TILE_FLOATS: usize = 64 * 1024;
+
+impl PackedConv {
+    /// Packs a (folded) burn convolution. Square kernels, equal strides and symmetric explicit
+    /// padding only: what ResNet-18 has.
+    fn new(conv: &Conv2d) -> Result<Self, ModelError> {
+        let [cout, cin, kh, kw] = conv.weight.dims();
+        let [sh, sw] = conv.stride;
+        let pad = match &conv.padding {
+            PaddingConfig2d::Explicit(t, l, b, r) if t == l && l == b && b == r => *t,
+            PaddingConfig2d::Valid => 0,
+            other => {
+                return Err(ModelError::Config(format!(
+                    "CPU trunk: padding {other:?} is not symmetric explicit padding"
+                )));
+            }
+        };
+        if kh != kw || sh != sw || conv.dilation != [1, 1] || conv.groups != 1 {
+            return Err(ModelError::Config(format!(
+                "CPU trunk: kernel {kh}x{kw}, stride {sh}x{sw}, dilation {:?}, groups {}: \
+                 expected a square, undilated, ungrouped convolution",
+                conv.dilation, conv.groups
+            )));
+        }
+        let k = kh;
+        let w = to_vec(conv.weight.val().into_data(), "conv weight")?;
+        let mut weight = vec![0f32; k * k * cin * cout];
+        for co in 0..cout {
+            for ci in 0..cin {
+                for ky in 0..k {
+                    for kx in 0..k {
+                        weight[((ky * k + kx) * cin + ci) * cout + co] =
+                            w[((co * cin + ci) * k + ky) * k + kx];
+                    }
+                }
+            }
+        }
+        let bias = match &conv.bias {
+            Some(b) => to_vec(b.val().into_data(), "conv bias")?,
+            None => vec![0f32; cout],
+        };
+        Ok(Self {
+            k,
+            stride: sh,
+            pad,
+            cin,
+            cout,
+            weight,
+            bias,
+        })
+    }
+
+    fn out_size(&self, size: usize) -> usize {
+        (size + 2 * self.pad - self.k) / self.stride + 1
+    }
+
+    /// `relu?(conv(x) + bias + residual?)`; `residual` has the output's shape.
+    fn forward(&self, x: &FeatureMap, residual: Option<&FeatureMap>, relu: bool) -> FeatureMap {
+        let (oh, ow) = (self.out_size(x.h), self.out_size(x.w));
+        let rows = x.n * oh * ow;
+        let kdim = self.k * self.k * self.cin;
+        let n = self.cout;
+        let mut out = vec![0f32; rows * n];
+        // A 1x1 stride-1 convolution reads the NHWC map as it is: no im2col.
+        let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
+        let threads = rayon::current_num_threads().max(1);
+        let tile = (TILE_FLOATS / kdim).clamp(16, 1024);
+        // Enough tiles to keep every thread busy; where a map is too small for that, one tile
+        // and the gemm crate splits the columns across the threads instead.
+        let tile = tile.min(rows.div_ceil(2 * threads)).max(16);
+        let split_columns = rows <= tile;
+        let run_tile = |(t, dst): (usize, &mut [f32]), col: &mut Vec<f32>| {
+            let start = t * tile;
+            let m = dst.len() / n;
+            let lhs: &[f32] = if direct {
+                &x.data[start * kdim..(start + m) * kdim]
+            } else {
+                col.resize(m * kdim, 0.0);
+                self.im2col(x, oh, ow, start, m, col);
+                col
+            };
+            let par = if split_columns {
+                gemm::Parallelism::Rayon(threads)
+            } else {
+                gemm::Parallelism::None
+            };
+            // SAFETY: dst is m x n row-major, lhs m x kdim row-major, weight kdim x n row-major;
+            // the slices are exactly those sizes.
+            unsafe {
+                gemm::gemm(
+                    m,
+                    n,
+                    kdim,
+                    dst.as_mut_ptr(),
+                    1,
+                    n as isize,
+                    false,
+                    lhs.as_ptr(),
+                    1,
+                    kdim as isize,
+                    self.weight.as_ptr(),
+                    1,
+                    n as isize,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    par,
+                );
+            }
+            let res = residual.map(|r| &r.data[start * n..(start + m) * n]);
+            epilogue(dst, &self.bias, res, relu);
+        };
+        if split_columns {
+            run_tile((0, &mut out), &mut Vec::new());
+        } else {
+            out.par_chunks_mut(tile * n)
+                .enumerate()
+                .for_each_init(Vec::new, |col, job| run_tile(job, col));
+        }
+        FeatureMap {
+            n: x.n,
+            h: oh,
+            w: ow,
+            c: n,
+            data: out,
+        }
+    }
+
+    /// Writes the patches of output rows `start..start + m` to `col` (`m x k*k*cin`), zeros
+    /// where the kernel hangs over the padding. Each kernel row's in-bounds run of pixels is
+    /// contiguous in NHWC, so it is one copy.
+    fn im2col(
+        &self,
+        x: &FeatureMap,
+        oh: usize,
+        ow: usize,
+        start: usize,
+        m: usize,
+        col: &mut [f32],
+    ) {
+        let (k, s, p, cin) = (self.k, self.stride, self.pad, self.cin);
+        let kdim = k * k * cin;
+        for r in 0..m {
+            let idx = start + r;
+            let (img, y, xo) = (idx / (oh * ow), (idx / ow) % oh, idx % ow);
+            let patch = &mut col[r * kdim..(r + 1) * kdim];
+            // Kernel columns whose input column lies inside the map.
+            let x0 = (xo * s) as isize - p as isize;
+            let kx_lo = (-x0).clamp(0, k as isize) as usize;
+            let kx_hi = (x.w as isize - x0).clamp(0, k as isize) as usize;
+            for ky in 0..k {
+                let row = &mut patch[ky * k * cin..(ky + 1) * k * cin];
+                let iy = (y * s + ky) as isize - p as isize;
+                if iy < 0 || iy >= x.h as isize || kx_lo >= kx_hi {
+                    row.fill(0.0);
+                    continue;
+                }
+                row[..kx_lo * cin].fill(0.0);
+                row[kx_hi * cin..].fill(0.0);
+                let ix = (x0 + kx_lo as isize) as usize;
+                let src = ((img * x.h + iy as usize) * x.w + ix) * cin;
+                row[kx_lo * cin..kx_hi * cin]
+                    .copy_from_slice(&x.data[src..src + (kx_hi - kx_lo) * cin]);
+            }
+        }
+    }
+}
+
+/// Bias, residual and ReLU over one output tile (`rows x bias.len()`), in one pass.
+fn epilogue(dst: &mut [f32], bias: &[f32], residual: Option<&[f32]>, relu: bool) {
+    let n = bias.len();
+    match residual {
+        Some(res) => {
+            for (d, r) in dst.chunks_exact_mut(n).zip(res.chunks_exact(n)) {
+                for ((v, b), r) in d.iter_mut().zip(bias).zip(r) {
+                    *v += b + r;
+                }
+            }
+        }
+        None => {
+            for d in dst.chunks_exact_mut(n) {
+                for (v, b) in d.iter_mut().zip(bias) {
+                    *v += b;
+                }
+            }
+        }
+    }
+    if relu {
+        for v in dst.iter_mut() {
+            *v = v.max(0.0);
+        }
+    }
+}
+
+/// torchvision's max pool (3x3, stride 2, padding 1: the padding never wins a max).
+fn max_pool_3x3_s2(x: &FeatureMap) -> FeatureMap {
+    let (oh, ow, c) = ((x.h + 1) / 2, (x.w + 1) / 2, x.c);
+    let mut out = vec![f32::NEG_INFINITY; x.n * oh * ow * c];
+    out.par_chunks_mut(ow * c)
+        .enumerate()
+        .for_each(|(row, dst)| {
+            let (img, y) = (row / oh, row % oh);
+            for ky in 0..3 {
+                let iy = (2 * y + ky) as isize - 1;
+                if iy < 0 || iy >= x.h as isize {
+                    continue;
+                }
+                let src_row = (img * x.h + iy as usize) * x.w;
+                for (xo, d) in dst.chunks_exact_mut(c).enumerate() {
+                    for kx in 0..3 {
+                        let ix = (2 * xo + kx) as isize - 1;
+                        if ix < 0 || ix >= x.w as isize {
+                            continue;
+                        }
+                        let s = &x.data[(src_row + ix as usize) * c..][..c];
+                        for (a, b) in d.iter_mut().zip(s) {
+                            *a = a.max(*b);
+                        }
+                    }
+                }
+            }
+        });
+    FeatureMap {
+        n: x.n,
+        h: oh,
+        w: ow,
+        c,
+        data: out,
+    }
+}
+
+#[derive(Debug, Clone)]
+struct PackedBlock {
+    conv1: PackedConv,
+    conv2: PackedConv,
+    downsample: Option<PackedConv>,
+}
+
+impl PackedBlock {
+    fn new(b: &BasicBlock) -> Result<Self, ModelError> {
+        Ok(Self {
+            conv1: PackedConv::new(&b.conv1)?,
+            conv2: PackedConv::new(&b.conv2)?,
+            downsample: b
+                .downsample
+                .as_ref()
+                .map(|d| PackedConv::new(&d.conv))
+                .transpose()?,
+        })
+    }
+
+    fn forward(&self, x: FeatureMap) -> FeatureMap {
+        let identity = self.downsample.as_ref().map(|d| d.forward(&x, None, false));
+        let out = self.conv1.forward(&x, None, true);
+        self.conv2
+            .forward(&out, Some(identity.as_ref().unwrap_or(&x)), true)
+    }
+}
+
+/// ResNet-18 to layer4 plus the image-feature projection, packed for the CPU.
+#[derive(Debug, Clone)]
+pub struct CpuVisionTrunk {
+    conv1: PackedConv,
+    blocks: Vec<PackedBlock>,
+    proj: PackedConv,
+}
+
+impl CpuVisionTrunk {
+    /// Packs a backbone whose batch norms are folded (`ResNet18::fold_batch_norm`) and the
+    /// projection that follows it.
+    pub fn new(backbone: &ResNet18, proj: &Conv2d) -> Result<Self, ModelError> {
+        let all_folded = std::iter::once(&backbone.bn1)
+            .chain(
+                backbone
+                    .layer1
+                    .iter()
+                    .chain(&backbone.layer2)
+                    .chain(&backbone.layer3)
+                    .chain(&backbone.layer4)
+                    .flat_map(|b| {
+                        [&b.bn1, &b.bn2]
+                            .into_iter()
+                            .chain(b.downsample.as_ref().map(|d| &d.bn))
+                    }),
+            )
+            .all(|bn| bn.folded);
+        if !all_folded {
+            return Err(ModelError::Config(
+                "CPU trunk: fold the batch norms before packing the backbone".into(),
+            ));
+        }
+        Ok(Self {
+            conv1: PackedConv::new(&backbone.conv1)?,
+            blocks: backbone
+                .layer1
+                .iter()
+                .chain(&backbone.layer2)
+                .chain(&backbone.layer3)
+                .chain(&backbone.layer4)
+                .map(PackedBlock::new)
+                .collect::<Result<_, _>>()?,
+            proj: PackedConv::new(proj)?,
+        })
+    }
+
+    /// `[B, 3, H, W]` (ImageNet-normalized) to the camera's tokens `[B, h*w, dim_model]`, in
+    /// the order of `reshape([B, D, h*w]).swap_dims(1, 2)` on the NCHW map (row-major pixels).
+    /// Also returns layer4's `(h, w)`.
+    pub fn forward(
+        &self,
+        image: Tensor<4>,
+        device: &Device,
+    ) -> Result<(Tensor<3>, [usize; 2]), ModelError> {
+        let [n, c, h, w] = image.dims();
+        if c != self.conv1.cin {
+            return Err(ModelError::Input(format!(
+                "image has {c} channels, the backbone expects {}",
+                self.conv1.cin
+            )));
+        }
+        let data = to_vec(image.permute([0, 2, 3, 1]).into_data(), "image")?;
+        let x = FeatureMap { n, h, w, c, data };
+        let mut x = max_pool_3x3_s2(&self.conv1.forward(&x, None, true));
+        for b in &self.blocks {
+            x = b.forward(x);
+        }
+        let tokens = self.proj.forward(&x, None, false);
+        let (fh, fw) = (tokens.h, tokens.w);
+        let t = Tensor::from_data(TensorData::new(tokens.data, [n, fh * fw, tokens.c]), device);
+        Ok((t, [fh, fw]))
+    }
+}
+
+fn to_vec(data: TensorData, what: &str) -> Result<Vec<f32>, ModelError> {
+    data.convert::<f32>()
+        .try_into_vec::<f32>()
+        .map_err(|e| ModelError::Input(format!("CPU trunk: reading the {what}: {e:?}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backbone::FrozenBatchNorm2d;
+    use burn::module::Param;
+    use burn::nn::conv::Conv2dConfig;
+    use burn::tensor::Distribution;
+
+    fn randomize(bn: &mut FrozenBatchNorm2d, device: &Device) {
+        let c = bn.weight.dims()[0];
+        let r = |lo, hi| {
+            Param::from_tensor(Tensor::<1>::random(
+                [c],
+                Distribution::Uniform(lo, hi),
+                device,
+            ))
+        };
+        bn.weight = r(0.5, 1.5);
+        bn.bias = r(-0.5, 0.5);
+        bn.running_mean = r(-0.2, 0.2);
+        bn.running_var = r(0.5, 2.0);
+    }
+
+    /// Our trunk against burn's convolutions on the same folded weights, at odd sizes (the
+    /// padding and stride edges) and with two images (the batch edge).
+    #[test]
+    fn matches_the_burn_backbone() {
+        let device = Device::flex();
+        let mut net = ResNet18::new(&device);
+        randomize(&mut net.bn1, &device);
+        for b in net
+            .layer1
+            .iter_mut()
+            .chain(&mut net.layer2)
+            .chain(&mut net.layer3)
+            .chain(&mut net.layer4)
+        {
+            randomize(&mut b.bn1, &device);
+            randomize(&mut b.bn2, &device);
+            if let Some(d) = &mut b.downsample {
+                randomize(&mut d.bn, &device);
+            }
+        }
+        let proj = Conv2dConfig::new([512, 32], [1, 1]).init(&device);
+        let unpacked = CpuVisionTrunk::new(&net, &proj);
+        assert!(unpacked.is_err(), "an unfolded backbone must be refused");
+        net.fold_batch_norm();
+        let trunk = CpuVisionTrunk::new(&net, &proj).unwrap();
+        for [h, w] in [[37, 53], [64, 96]] {
+            let x = Tensor::<4>::random([2, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
+            let feat = net.forward(x.clone());
+            let [n, d, fh, fw] = proj.forward(feat).dims();
+            let want = proj
+                .forward(net.forward(x.clone()))
+                .reshape([n, d, fh * fw])
+                .swap_dims(1, 2)
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap();
+            let (got, hw) = trunk.forward(x, &device).unwrap();
+            assert_eq!(hw, [fh, fw]);
+            assert_eq!(got.dims(), [n, fh * fw, d]);
+            let got = got.into_data().try_to_vec::<f32>().unwrap();
+            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let err = got
+                .iter()
+                .zip(&want)
+                .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+            assert!(
+                err <= 1e-4 * scale.max(1.0),
+                "{h}x{w}: max abs err {err} (scale {scale})"
+            );
+        }
+    }
+}
