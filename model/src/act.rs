@@ -104,14 +104,20 @@ impl Act {
 
     /// Prepares the network for inference: folds the batch norms, computes the first decoder
     /// layer's self-attention block once (see `decoder_prefix`) and, on the CPU, packs the
-    /// vision trunk for [`crate::cpu_trunk`]. Do not train or save a prepared network.
+    /// vision trunk ([`crate::cpu_trunk`]) and the transformer's linear layers
+    /// ([`crate::cpu_linear`]). Do not train or save a prepared network.
     pub fn prepare_inference(&mut self) -> Result<(), ModelError> {
         self.fold_batch_norm();
         let device = self.action_head.weight.device();
+        let cpu = device == Device::flex();
         self.cpu_trunk = match (&self.backbone, &self.encoder_img_feat_input_proj) {
-            (Some(b), Some(p)) if device == Device::flex() => Some(CpuVisionTrunk::new(b, p)?),
+            (Some(b), Some(p)) if cpu => Some(CpuVisionTrunk::new(b, p)?),
             _ => None,
         };
+        if cpu {
+            self.encoder.pack_for_cpu()?;
+            self.decoder.pack_for_cpu()?;
+        }
         self.decoder_prefix = self.decoder.layers.first().map(|l0| {
             let c = &self.config;
             let device = self.action_head.weight.device();

@@ -242,7 +242,7 @@ fn epilogue(dst: &mut [f32], bias: &[f32], residual: Option<&[f32]>, relu: bool)
 
 /// torchvision's max pool (3x3, stride 2, padding 1: the padding never wins a max).
 fn max_pool_3x3_s2(x: &FeatureMap) -> FeatureMap {
-    let (oh, ow, c) = ((x.h + 1) / 2, (x.w + 1) / 2, x.c);
+    let (oh, ow, c) = (x.h.div_ceil(2), x.w.div_ceil(2), x.c);
     let mut out = vec![f32::NEG_INFINITY; x.n * oh * ow * c];
     out.par_chunks_mut(ow * c)
         .enumerate()

@@ -5,7 +5,8 @@
 //! - [`backbone`]: ResNet-18 to layer4 with frozen batch norm; [`cpu_trunk`]: the same for
 //!   inference on our own NHWC convolution.
 //! - [`position`]: the VAE encoder's sinusoid table and the 2-D sine embedding.
-//! - [`transformer`]: DETR-style encoder/decoder layers (position into queries and keys only).
+//! - [`transformer`]: DETR-style encoder/decoder layers (position into queries and keys only);
+//!   [`cpu_linear`]: their linear layers for inference on the CPU.
 //! - [`cvae`]: the CVAE encoder (training only).
 //! - [`act::Act`]: the whole network; [`loss::act_loss`]: masked L1 + KL.
 //! - [`normalize`]: LeRobot's feature normalization, for training and the runtime alike.
@@ -14,6 +15,7 @@
 pub mod act;
 pub mod backbone;
 pub mod config;
+pub mod cpu_linear;
 pub mod cpu_trunk;
 pub mod cvae;
 pub mod loss;

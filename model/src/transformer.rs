@@ -6,15 +6,86 @@
 use burn::module::Module;
 use burn::nn::attention::{MhaInput, MultiHeadAttention, MultiHeadAttentionConfig};
 use burn::nn::{Dropout, DropoutConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
-use burn::tensor::activation::{gelu, relu};
+use burn::tensor::activation::{gelu, quiet_softmax, relu, softmax};
 use burn::tensor::{Bool, Device, Tensor};
 
+use crate::ModelError;
 use crate::config::{ActConfig, Activation};
+use crate::cpu_linear::CpuLinear;
 
 fn mha(c: &ActConfig, device: &Device) -> MultiHeadAttention {
     MultiHeadAttentionConfig::new(c.dim_model, c.n_heads)
         .with_dropout(c.dropout)
         .init(device)
+}
+
+/// One attention's four projections packed for the CPU ([`crate::cpu_linear`]), set by
+/// `pack_for_cpu` on a network prepared for inference.
+#[derive(Debug, Clone)]
+pub struct CpuAttention {
+    query: CpuLinear,
+    key: CpuLinear,
+    value: CpuLinear,
+    output: CpuLinear,
+}
+
+impl CpuAttention {
+    fn new(mha: &MultiHeadAttention) -> Result<Self, ModelError> {
+        Ok(Self {
+            query: CpuLinear::new(&mha.query)?,
+            key: CpuLinear::new(&mha.key)?,
+            value: CpuLinear::new(&mha.value)?,
+            output: CpuLinear::new(&mha.output)?,
+        })
+    }
+
+    /// burn's `MultiHeadAttention::forward` at inference (no dropout), step for step, with the
+    /// projections through the packed linears.
+    fn forward(
+        &self,
+        mha: &MultiHeadAttention,
+        [query, key, value]: [Tensor<3>; 3],
+        key_padding_mask: Option<Tensor<2, Bool>>,
+    ) -> Tensor<3> {
+        let [b, s1, d] = query.dims();
+        let s2 = key.dims()[1];
+        let heads =
+            |t: Tensor<3>, s: usize| t.reshape([b, s, mha.n_heads, mha.d_k]).swap_dims(1, 2);
+        let q = heads(self.query.forward(&mha.query, query), s1);
+        let k = heads(self.key.forward(&mha.key, key), s2);
+        let v = heads(self.value.forward(&mha.value, value), s2);
+        let mut scores = q.matmul(k.transpose()).div_scalar((mha.d_k as f32).sqrt());
+        if let Some(m) = key_padding_mask {
+            scores = scores.mask_fill(m.reshape([b, 1, 1, s2]), mha.min_float);
+        }
+        let weights = if mha.quiet_softmax {
+            quiet_softmax(scores, 3)
+        } else {
+            softmax(scores, 3)
+        };
+        let context = weights.matmul(v).swap_dims(1, 2).reshape([b, s1, d]);
+        self.output.forward(&mha.output, context)
+    }
+}
+
+/// `mha(input).context`, through the packed projections when there are some.
+fn attend(
+    mha: &MultiHeadAttention,
+    cpu: Option<&CpuAttention>,
+    [query, key, value]: [Tensor<3>; 3],
+    key_padding_mask: Option<Tensor<2, Bool>>,
+) -> Tensor<3> {
+    match cpu {
+        Some(c) => c.forward(mha, [query, key, value], key_padding_mask),
+        None => {
+            let input = MhaInput::new(query, key, value);
+            let input = match key_padding_mask {
+                Some(m) => input.mask_pad(m),
+                None => input,
+            };
+            mha.forward(input).context
+        }
+    }
 }
 
 fn with_pos(x: &Tensor<3>, pos: Option<&Tensor<3>>) -> Tensor<3> {
@@ -32,6 +103,9 @@ pub struct FeedForward {
     pub dropout: Dropout,
     #[module(skip)]
     pub activation: Activation,
+    /// linear1 and linear2 packed for the CPU (inference only).
+    #[module(skip)]
+    pub cpu: Option<[CpuLinear; 2]>,
 }
 
 impl FeedForward {
@@ -41,17 +115,32 @@ impl FeedForward {
             linear2: LinearConfig::new(c.dim_feedforward, c.dim_model).init(device),
             dropout: DropoutConfig::new(c.dropout).init(),
             activation: c.feedforward_activation,
+            cpu: None,
         }
     }
 
+    fn pack_for_cpu(&mut self) -> Result<(), ModelError> {
+        self.cpu = Some([
+            CpuLinear::new(&self.linear1)?,
+            CpuLinear::new(&self.linear2)?,
+        ]);
+        Ok(())
+    }
+
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let h = self.linear1.forward(x);
+        let h = match &self.cpu {
+            Some([l1, _]) => l1.forward(&self.linear1, x),
+            None => self.linear1.forward(x),
+        };
         let h = match self.activation {
             Activation::Gelu => gelu(h),
             // Glu is refused by ActConfig::validate.
             Activation::Relu | Activation::Glu => relu(h),
         };
-        self.linear2.forward(self.dropout.forward(h))
+        match &self.cpu {
+            Some([_, l2]) => l2.forward(&self.linear2, h),
+            None => self.linear2.forward(self.dropout.forward(h)),
+        }
     }
 }
 
@@ -65,6 +154,9 @@ pub struct EncoderLayer {
     pub dropout2: Dropout,
     #[module(skip)]
     pub pre_norm: bool,
+    /// self_attn's projections packed for the CPU (inference only).
+    #[module(skip)]
+    pub cpu_attn: Option<CpuAttention>,
 }
 
 impl EncoderLayer {
@@ -77,7 +169,15 @@ impl EncoderLayer {
             dropout1: DropoutConfig::new(c.dropout).init(),
             dropout2: DropoutConfig::new(c.dropout).init(),
             pre_norm: c.pre_norm,
+            cpu_attn: None,
         }
+    }
+
+    /// Packs the linear layers for [`crate::cpu_linear`]: inference on the CPU only (dropout
+    /// is no longer applied).
+    pub fn pack_for_cpu(&mut self) -> Result<(), ModelError> {
+        self.cpu_attn = Some(CpuAttention::new(&self.self_attn)?);
+        self.ff.pack_for_cpu()
     }
 
     /// `key_padding_mask`: `[B, S]`, true where a token is padding.
@@ -94,11 +194,13 @@ impl EncoderLayer {
             x
         };
         let qk = with_pos(&x, pos);
-        let mut input = MhaInput::new(qk.clone(), qk, x);
-        if let Some(m) = key_padding_mask {
-            input = input.mask_pad(m);
-        }
-        let x = skip + self.dropout1.forward(self.self_attn.forward(input).context);
+        let context = attend(
+            &self.self_attn,
+            self.cpu_attn.as_ref(),
+            [qk.clone(), qk, x],
+            key_padding_mask,
+        );
+        let x = skip + self.dropout1.forward(context);
         let (skip, x) = if self.pre_norm {
             (x.clone(), self.norm2.forward(x))
         } else {
@@ -133,6 +235,12 @@ impl Encoder {
         }
     }
 
+    pub fn pack_for_cpu(&mut self) -> Result<(), ModelError> {
+        self.layers
+            .iter_mut()
+            .try_for_each(EncoderLayer::pack_for_cpu)
+    }
+
     pub fn forward(
         &self,
         mut x: Tensor<3>,
@@ -162,6 +270,9 @@ pub struct DecoderLayer {
     pub dropout3: Dropout,
     #[module(skip)]
     pub pre_norm: bool,
+    /// multihead_attn's projections packed for the CPU (inference only).
+    #[module(skip)]
+    pub cpu_cross_attn: Option<CpuAttention>,
 }
 
 impl DecoderLayer {
@@ -177,7 +288,15 @@ impl DecoderLayer {
             dropout2: DropoutConfig::new(c.dropout).init(),
             dropout3: DropoutConfig::new(c.dropout).init(),
             pre_norm: c.pre_norm,
+            cpu_cross_attn: None,
         }
+    }
+
+    /// Packs the cross-attention and feed-forward linears for [`crate::cpu_linear`] (inference
+    /// on the CPU only; the self-attention block is precomputed there).
+    pub fn pack_for_cpu(&mut self) -> Result<(), ModelError> {
+        self.cpu_cross_attn = Some(CpuAttention::new(&self.multihead_attn)?);
+        self.ff.pack_for_cpu()
     }
 
     /// The self-attention block: `(skip, x)` for the cross-attention block.
@@ -218,12 +337,13 @@ impl DecoderLayer {
     ) -> Tensor<3> {
         let q = with_pos(&x, Some(query_pos));
         let k = with_pos(memory, Some(memory_pos));
-        let x = skip
-            + self.dropout2.forward(
-                self.multihead_attn
-                    .forward(MhaInput::new(q, k, memory.clone()))
-                    .context,
-            );
+        let context = attend(
+            &self.multihead_attn,
+            self.cpu_cross_attn.as_ref(),
+            [q, k, memory.clone()],
+            None,
+        );
+        let x = skip + self.dropout2.forward(context);
         let (skip, x) = if self.pre_norm {
             (x.clone(), self.norm3.forward(x))
         } else {
@@ -281,6 +401,12 @@ impl Decoder {
                 self.forward_from(first, memory, query_pos, memory_pos)
             }
         }
+    }
+
+    pub fn pack_for_cpu(&mut self) -> Result<(), ModelError> {
+        self.layers
+            .iter_mut()
+            .try_for_each(DecoderLayer::pack_for_cpu)
     }
 
     /// The forward pass from the first layer's self-attention block output
