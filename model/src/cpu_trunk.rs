@@ -5,8 +5,9 @@
 //! the weights on every call, and adds the bias, the residual and the ReLU as separate passes.
 //! Here the activations stay NHWC from the first convolution to the tokens, the weights are
 //! packed once (`[kh * kw * cin, cout]`, batch norm folded in), each convolution is an im2col
-//! tile and one gemm-crate call per tile, and the bias, the residual and the ReLU are applied to
-//! the tile while it is still in cache. Tiles run on rayon's pool (the one `--threads` sizes).
+//! tile and one gemm-crate call per tile (the larger 3x3 stride-1 maps by Winograd's F(2x2, 3x3)
+//! instead, [`crate::winograd`]), and the bias, the residual and the ReLU are applied to the tile
+//! while it is still in cache. Tiles run on rayon's pool (the one `--threads` sizes).
 //!
 //! The function is the same as [`crate::backbone::ResNet18::forward`] followed by
 //! `encoder_img_feat_input_proj`; only the order of the sums differs (the parity tests hold it
@@ -19,6 +20,7 @@ use rayon::prelude::*;
 
 use crate::ModelError;
 use crate::backbone::{BasicBlock, ResNet18};
+use crate::winograd;
 
 /// An NHWC feature map: `n` images of `h x w` pixels with `c` channels, channels innermost.
 #[derive(Debug, Clone)]
@@ -41,7 +43,13 @@ struct PackedConv {
     cout: usize,
     weight: Vec<f32>,
     bias: Vec<f32>,
+    /// For 3x3 stride-1 convolutions: the weights transformed for [`crate::winograd`].
+    winograd: Option<Vec<f32>>,
 }
+
+/// Maps of at least this many pixels per image take the Winograd path (fewer than 64 output
+/// tiles would not keep the 16 gemms busy).
+const WINOGRAD_MIN_PIXELS: usize = 256;
 
 /// About how many f32 one im2col tile holds (256 KiB: in L2 with the gemm's packed panels).
 const TILE_FLOATS: usize = 64 * 1024;
@@ -85,6 +93,8 @@ impl PackedConv {
             Some(b) => to_vec(b.val().into_data(), "conv bias")?,
             None => vec![0f32; cout],
         };
+        let winograd =
+            (k == 3 && sh == 1 && pad == 1).then(|| winograd::transform_weights(&w, cin, cout));
         Ok(Self {
             k,
             stride: sh,
@@ -93,6 +103,7 @@ impl PackedConv {
             cout,
             weight,
             bias,
+            winograd,
         })
     }
 
@@ -102,6 +113,53 @@ impl PackedConv {
 
     /// `relu?(conv(x) + bias + residual?)`; `residual` has the output's shape.
     fn forward(&self, x: &FeatureMap, residual: Option<&FeatureMap>, relu: bool) -> FeatureMap {
+        match &self.winograd {
+            Some(u) if x.h * x.w >= WINOGRAD_MIN_PIXELS => {
+                self.forward_winograd(u, x, residual, relu)
+            }
+            _ => self.forward_im2col(x, residual, relu),
+        }
+    }
+
+    /// The 3x3 stride-1 convolution by Winograd's F(2x2, 3x3), image by image.
+    fn forward_winograd(
+        &self,
+        u: &[f32],
+        x: &FeatureMap,
+        residual: Option<&FeatureMap>,
+        relu: bool,
+    ) -> FeatureMap {
+        let conv = winograd::Conv {
+            h: x.h,
+            w: x.w,
+            cin: self.cin,
+            cout: self.cout,
+            weights: u,
+            bias: &self.bias,
+            relu,
+        };
+        let (img_in, img_out) = (x.h * x.w * self.cin, x.h * x.w * self.cout);
+        let mut out = vec![0f32; x.n * img_out];
+        for (i, dst) in out.chunks_exact_mut(img_out).enumerate() {
+            let res = residual.map(|r| &r.data[i * img_out..(i + 1) * img_out]);
+            conv.run(&x.data[i * img_in..(i + 1) * img_in], res, dst);
+        }
+        FeatureMap {
+            n: x.n,
+            h: x.h,
+            w: x.w,
+            c: self.cout,
+            data: out,
+        }
+    }
+
+    /// Any convolution as im2col tiles and one gemm per tile.
+    fn forward_im2col(
+        &self,
+        x: &FeatureMap,
+        residual: Option<&FeatureMap>,
+        relu: bool,
+    ) -> FeatureMap {
         let (oh, ow) = (self.out_size(x.h), self.out_size(x.w));
         let rows = x.n * oh * ow;
         let kdim = self.k * self.k * self.cin;
@@ -408,6 +466,39 @@ mod tests {
         bn.running_var = r(0.5, 2.0);
     }
 
+    /// Winograd against im2col on one convolution: odd sizes (partial tiles), two images,
+    /// residual and ReLU.
+    #[test]
+    fn winograd_matches_im2col() {
+        let device = Device::flex();
+        let conv = Conv2dConfig::new([24, 40], [3, 3])
+            .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+            .init(&device);
+        let packed = PackedConv::new(&conv).unwrap();
+        let (n, h, w) = (2, 17, 23);
+        let map = |c: usize, seed: f32| FeatureMap {
+            n,
+            h,
+            w,
+            c,
+            data: (0..n * h * w * c)
+                .map(|i| (i as f32 * 0.37 + seed).sin())
+                .collect(),
+        };
+        let (x, res) = (map(24, 0.1), map(40, 0.7));
+        let u = packed.winograd.as_ref().unwrap();
+        for relu in [false, true] {
+            let a = packed.forward_winograd(u, &x, Some(&res), relu);
+            let b = packed.forward_im2col(&x, Some(&res), relu);
+            let err = a
+                .data
+                .iter()
+                .zip(&b.data)
+                .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+            assert!(err <= 1e-5, "relu {relu}: max abs err {err}");
+        }
+    }
+
     /// Our trunk against burn's convolutions on the same folded weights, at odd sizes (the
     /// padding and stride edges) and with two images (the batch edge).
     #[test]
@@ -433,7 +524,8 @@ mod tests {
         assert!(unpacked.is_err(), "an unfolded backbone must be refused");
         net.fold_batch_norm();
         let trunk = CpuVisionTrunk::new(&net, &proj).unwrap();
-        for [h, w] in [[37, 53], [64, 96]] {
+        // 97x131: layer1's maps (25x33) take the Winograd path, with partial tiles.
+        for [h, w] in [[37, 53], [97, 131]] {
             let x = Tensor::<4>::random([2, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
             let feat = net.forward(x.clone());
             let [n, d, fh, fw] = proj.forward(feat).dims();

@@ -3,7 +3,7 @@
 //!
 //! - [`config::ActConfig`]: LeRobot's config fields and defaults.
 //! - [`backbone`]: ResNet-18 to layer4 with frozen batch norm; [`cpu_trunk`]: the same for
-//!   inference on our own NHWC convolution.
+//!   inference on our own NHWC convolution ([`winograd`] for the 3x3 stride-1 ones).
 //! - [`position`]: the VAE encoder's sinusoid table and the 2-D sine embedding.
 //! - [`transformer`]: DETR-style encoder/decoder layers (position into queries and keys only);
 //!   [`cpu_linear`]: their linear layers for inference on the CPU.
@@ -23,6 +23,7 @@ pub mod normalize;
 pub mod position;
 pub mod transformer;
 pub mod weights;
+pub mod winograd;
 
 pub use act::{Act, ActInput, ActOutput};
 pub use config::{ActConfig, ActFeatures, Activation, Preset};
