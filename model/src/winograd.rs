@@ -25,15 +25,12 @@ pub fn transform_weights(w: &[f32], cin: usize, cout: usize) -> Vec<f32> {
     for co in 0..cout {
         for ci in 0..cin {
             let g = |ky: usize, kx: usize| w[((co * cin + ci) * 3 + ky) * 3 + kx];
-            // G g: 4 x 3.
-            let mut t = [[0f32; 3]; 4];
-            for kx in 0..3 {
+            // G g: 4 x 3, column by column.
+            let cols: [[f32; 4]; 3] = std::array::from_fn(|kx| {
                 let (g0, g1, g2) = (g(0, kx), g(1, kx), g(2, kx));
-                t[0][kx] = g0;
-                t[1][kx] = 0.5 * (g0 + g1 + g2);
-                t[2][kx] = 0.5 * (g0 - g1 + g2);
-                t[3][kx] = g2;
-            }
+                [g0, 0.5 * (g0 + g1 + g2), 0.5 * (g0 - g1 + g2), g2]
+            });
+            let t: [[f32; 3]; 4] = std::array::from_fn(|i| std::array::from_fn(|kx| cols[kx][i]));
             // (G g) Gt: 4 x 4.
             for (i, r) in t.iter().enumerate() {
                 let row = [
