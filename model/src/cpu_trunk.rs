@@ -44,12 +44,23 @@ struct PackedConv {
     weight: Vec<f32>,
     bias: Vec<f32>,
     /// For 3x3 stride-1 convolutions: the weights transformed for [`crate::winograd`].
-    winograd: Option<Vec<f32>>,
+    winograd: Option<winograd::Weights>,
 }
 
-/// Maps of at least this many pixels per image take the Winograd path (fewer than 64 output
-/// tiles would not keep the 16 gemms busy).
+/// Maps of at least this many pixels per image take the Winograd path (on smaller ones, im2col
+/// measured as fast or faster).
 const WINOGRAD_MIN_PIXELS: usize = 256;
+
+/// F(4x4, 3x3) but on layer4 (512 channels), where F(2x2, 3x3) measured about 10% faster
+/// (fewer points, so fewer of the large weight matrices for each gemm to pack) and keeps the
+/// transformed weights at 16/9 of the originals instead of 36/9.
+fn winograd_tile(cout: usize) -> winograd::Tile {
+    if cout >= 512 {
+        winograd::Tile::F2
+    } else {
+        winograd::Tile::F4
+    }
+}
 
 /// About how many f32 one im2col tile holds (256 KiB: in L2 with the gemm's packed panels).
 const TILE_FLOATS: usize = 64 * 1024;
@@ -93,8 +104,8 @@ impl PackedConv {
             Some(b) => to_vec(b.val().into_data(), "conv bias")?,
             None => vec![0f32; cout],
         };
-        let winograd =
-            (k == 3 && sh == 1 && pad == 1).then(|| winograd::transform_weights(&w, cin, cout));
+        let winograd = (k == 3 && sh == 1 && pad == 1 && winograd::supports(cin, cout))
+            .then(|| winograd::Weights::new(&w, cin, cout, winograd_tile(cout)));
         Ok(Self {
             k,
             stride: sh,
@@ -124,7 +135,7 @@ impl PackedConv {
     /// The 3x3 stride-1 convolution by Winograd's F(2x2, 3x3), image by image.
     fn forward_winograd(
         &self,
-        u: &[f32],
+        u: &winograd::Weights,
         x: &FeatureMap,
         residual: Option<&FeatureMap>,
         relu: bool,
@@ -466,36 +477,44 @@ mod tests {
         bn.running_var = r(0.5, 2.0);
     }
 
-    /// Winograd against im2col on one convolution: odd sizes (partial tiles), two images,
-    /// residual and ReLU.
+    /// Winograd, both tile sizes, against im2col on one convolution: odd sizes (partial
+    /// tiles), two images, residual and ReLU.
     #[test]
     fn winograd_matches_im2col() {
         let device = Device::flex();
-        let conv = Conv2dConfig::new([24, 40], [3, 3])
+        let conv = Conv2dConfig::new([32, 48], [3, 3])
             .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
             .init(&device);
         let packed = PackedConv::new(&conv).unwrap();
-        let (n, h, w) = (2, 17, 23);
-        let map = |c: usize, seed: f32| FeatureMap {
-            n,
-            h,
-            w,
-            c,
-            data: (0..n * h * w * c)
-                .map(|i| (i as f32 * 0.37 + seed).sin())
-                .collect(),
-        };
-        let (x, res) = (map(24, 0.1), map(40, 0.7));
-        let u = packed.winograd.as_ref().unwrap();
-        for relu in [false, true] {
-            let a = packed.forward_winograd(u, &x, Some(&res), relu);
-            let b = packed.forward_im2col(&x, Some(&res), relu);
-            let err = a
-                .data
-                .iter()
-                .zip(&b.data)
-                .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
-            assert!(err <= 1e-5, "relu {relu}: max abs err {err}");
+        let weight = to_vec(conv.weight.val().into_data(), "weight").unwrap();
+        // 17x23: one block of tiles; 61x77: several blocks (for both tile sizes), in parallel.
+        for (n, h, w) in [(2, 17, 23), (1, 61, 77)] {
+            let map = |c: usize, seed: f32| FeatureMap {
+                n,
+                h,
+                w,
+                c,
+                data: (0..n * h * w * c)
+                    .map(|i| (i as f32 * 0.37 + seed).sin())
+                    .collect(),
+            };
+            let (x, res) = (map(32, 0.1), map(48, 0.7));
+            for tile in [winograd::Tile::F2, winograd::Tile::F4] {
+                let u = winograd::Weights::new(&weight, 32, 48, tile);
+                for relu in [false, true] {
+                    let a = packed.forward_winograd(&u, &x, Some(&res), relu);
+                    let b = packed.forward_im2col(&x, Some(&res), relu);
+                    let err = a
+                        .data
+                        .iter()
+                        .zip(&b.data)
+                        .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+                    assert!(
+                        err <= 1e-5,
+                        "{h}x{w} {tile:?}, relu {relu}: max abs err {err}"
+                    );
+                }
+            }
         }
     }
 
