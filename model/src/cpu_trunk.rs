@@ -5,9 +5,9 @@
 //! the weights on every call, and adds the bias, the residual and the ReLU as separate passes.
 //! Here the activations stay NHWC from the first convolution to the tokens, the weights are
 //! packed once (`[kh * kw * cin, cout]`, batch norm folded in), each convolution is an im2col
-//! tile and one gemm-crate call per tile (the larger 3x3 stride-1 maps by Winograd's F(2x2, 3x3)
-//! instead, [`crate::winograd`]), and the bias, the residual and the ReLU are applied to the tile
-//! while it is still in cache. Tiles run on rayon's pool (the one `--threads` sizes).
+//! tile and one gemm-crate call per tile (the larger 3x3 stride-1 maps by Winograd's F(4x4, 3x3)
+//! or F(2x2, 3x3) instead, [`crate::winograd`]), and the bias, the residual and the ReLU are applied
+//! to the tile while it is still in cache. Tiles run on rayon's pool (the one `--threads` sizes).
 //!
 //! The function is the same as [`crate::backbone::ResNet18::forward`] followed by
 //! `encoder_img_feat_input_proj`; only the order of the sums differs (the parity tests hold it
@@ -51,9 +51,9 @@ struct PackedConv {
 /// measured as fast or faster).
 const WINOGRAD_MIN_PIXELS: usize = 256;
 
-/// F(4x4, 3x3) but on layer4 (512 channels), where F(2x2, 3x3) measured about 10% faster
-/// (fewer points, so fewer of the large weight matrices for each gemm to pack) and keeps the
-/// transformed weights at 16/9 of the originals instead of 36/9.
+/// F(4x4, 3x3), but F(2x2, 3x3) on layer4 (512 channels): there the two measured about as fast
+/// (`cargo run -p act-model --example time_conv3x3`), and F(2x2, 3x3)'s transformed weights are
+/// 16/9 of the originals instead of 36/9 (about 110 MB less for layer4).
 fn winograd_tile(cout: usize) -> winograd::Tile {
     if cout >= 512 {
         winograd::Tile::F2
@@ -132,7 +132,8 @@ impl PackedConv {
         }
     }
 
-    /// The 3x3 stride-1 convolution by Winograd's F(2x2, 3x3), image by image.
+    /// The 3x3 stride-1 convolution by Winograd (the tile size its weights were transformed
+    /// for), image by image.
     fn forward_winograd(
         &self,
         u: &winograd::Weights,
