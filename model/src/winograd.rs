@@ -190,6 +190,8 @@ pub enum Tile {
 #[derive(Debug, Clone)]
 pub struct Weights {
     tile: Tile,
+    cin: usize,
+    cout: usize,
     u: Vec<f32>,
 }
 
@@ -200,7 +202,7 @@ impl Weights {
             Tile::F2 => transform_weights::<2, 4, F2>(w, cin, cout),
             Tile::F4 => transform_weights::<4, 6, F4>(w, cin, cout),
         };
-        Self { tile, u }
+        Self { tile, cin, cout, u }
     }
 }
 
@@ -240,8 +242,21 @@ pub struct Conv<'a> {
 
 impl Conv<'_> {
     /// `relu?(conv3x3(x, pad 1) + bias + residual?)` for one image `x` (`h x w x cin`) into
-    /// `out` (`h x w x cout`), blocks of tile rows in parallel.
+    /// `out` (`h x w x cout`), blocks of tile rows in parallel. The slices must have those
+    /// sizes (a caller's bug otherwise: it panics).
     pub fn run(&self, x: &[f32], residual: Option<&[f32]>, out: &mut [f32]) {
+        let pixels = self.h * self.w;
+        assert_eq!(x.len(), pixels * self.cin, "winograd: input size");
+        assert_eq!(out.len(), pixels * self.cout, "winograd: output size");
+        assert!(
+            residual.is_none_or(|r| r.len() == out.len()),
+            "winograd: residual size"
+        );
+        assert_eq!(
+            (self.weights.cin, self.weights.cout),
+            (self.cin, self.cout),
+            "winograd: weights for other channel counts"
+        );
         match self.weights.tile {
             Tile::F2 => self.run_tiles::<2, 4, F2>(x, residual, out),
             Tile::F4 => self.run_tiles::<4, 6, F4>(x, residual, out),
