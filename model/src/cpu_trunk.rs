@@ -544,8 +544,9 @@ mod tests {
         assert!(unpacked.is_err(), "an unfolded backbone must be refused");
         net.fold_batch_norm();
         let trunk = CpuVisionTrunk::new(&net, &proj).unwrap();
-        // 97x131: layer1's maps (25x33) take the Winograd path, with partial tiles.
-        for [h, w] in [[37, 53], [97, 131]] {
+        // 97x131: layer1's maps (25x33) take the Winograd path, with partial tiles. 480x640,
+        // ALOHA's camera: F(4x4, 3x3) on layers 1-3 in several blocks, F(2x2, 3x3) on layer4.
+        for [h, w] in [[37, 53], [97, 131], [480, 640]] {
             let x = Tensor::<4>::random([2, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
             let feat = net.forward(x.clone());
             let [n, d, fh, fw] = proj.forward(feat).dims();
