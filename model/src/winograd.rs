@@ -10,8 +10,8 @@
 //!   0, ±1, ±2 and ∞ (the matrices are written out in its transforms).
 //!
 //! In 2D: `V = Bt d B` (input), `U = G g Gt` (weights, once at load), `Y = At (U ⊙ V) A`. In
-//! fp32 the transforms add rounding on the order of 1e-6 (F2) to 1e-5 (F4) relative; the parity
-//! tests hold the result to LeRobot's outputs.
+//! fp32 the transforms add rounding (more for F4's larger coefficients); the unit test holds both
+//! within 1e-5 of im2col, and the parity tests the whole network to LeRobot's outputs.
 
 use rayon::prelude::*;
 
@@ -282,6 +282,8 @@ impl Conv<'_> {
         let points = N * N;
         let block_tiles = (BLOCK_FLOATS / (points * cin)).max(MIN_BLOCK_TILES);
         let block_rows = block_tiles.div_ceil(tw);
+        // What the patches read off the map (the padding).
+        let zeros = vec![0f32; cin];
         out.par_chunks_mut(block_rows * M * w * cout)
             .enumerate()
             .for_each_init(
@@ -294,7 +296,7 @@ impl Conv<'_> {
                     v.par_chunks_mut(tw * points * cin)
                         .enumerate()
                         .for_each(|(r, row)| {
-                            wide(|| self.input_transform::<M, N, T>(x, ty0 + r, row))
+                            wide(|| self.input_transform::<M, N, T>(x, &zeros, ty0 + r, row))
                         });
                     m.par_chunks_mut(tiles * cout)
                         .enumerate()
@@ -344,22 +346,22 @@ impl Conv<'_> {
     fn input_transform<const M: usize, const N: usize, T: Transform<M, N>>(
         &self,
         x: &[f32],
+        zeros: &[f32],
         ty: usize,
         v: &mut [f32],
     ) {
         let (h, w, cin) = (self.h, self.w, self.cin);
-        let zeros = vec![0f32; cin];
         for (tx, vt) in v.chunks_exact_mut(N * N * cin).enumerate() {
             // The N x N input patch: slices of cin channels (zeros off the map, the padding).
             let px = |i: usize, j: usize| -> &[f32] {
                 let (y, xx) = ((M * ty + i) as isize - 1, (M * tx + j) as isize - 1);
                 if y < 0 || xx < 0 || y >= h as isize || xx >= w as isize {
-                    &zeros
+                    zeros
                 } else {
                     &x[(y as usize * w + xx as usize) * cin..][..cin]
                 }
             };
-            let mut d = [[zeros.as_slice(); N]; N];
+            let mut d = [[zeros; N]; N];
             for (i, dr) in d.iter_mut().enumerate() {
                 for (j, dv) in dr.iter_mut().enumerate() {
                     *dv = px(i, j);
@@ -392,9 +394,9 @@ impl Conv<'_> {
         dst: &mut [f32],
     ) {
         let (w, cout) = (self.w, self.cout);
-        let rows = dst.len() / (w * cout);
-        for tx in 0..w.div_ceil(M) {
-            let t = ty * w.div_ceil(M) + tx;
+        let (rows, tw) = (dst.len() / (w * cout), w.div_ceil(M));
+        for tx in 0..tw {
+            let t = ty * tw + tx;
             for c0 in (0..cout).step_by(LANES) {
                 let mut e = [[[0f32; LANES]; N]; N];
                 for (p, ev) in e.iter_mut().flatten().enumerate() {
