@@ -18,6 +18,7 @@ pub mod config;
 pub mod cpu_linear;
 pub mod cpu_trunk;
 pub mod cvae;
+pub mod dropout;
 pub mod loss;
 pub mod normalize;
 pub mod position;

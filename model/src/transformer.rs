@@ -4,7 +4,7 @@
 //! Everything here is batch-first: `[B, S, D]`.
 
 use burn::module::Module;
-use burn::nn::attention::{MhaInput, MultiHeadAttention, MultiHeadAttentionConfig};
+use burn::nn::attention::{MultiHeadAttention, MultiHeadAttentionConfig};
 use burn::nn::{Dropout, DropoutConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::{gelu, quiet_softmax, relu, softmax};
 use burn::tensor::{Bool, Device, Tensor};
@@ -12,6 +12,7 @@ use burn::tensor::{Bool, Device, Tensor};
 use crate::ModelError;
 use crate::config::{ActConfig, Activation};
 use crate::cpu_linear::CpuLinear;
+use crate::dropout::dropout;
 
 fn mha(c: &ActConfig, device: &Device) -> MultiHeadAttention {
     MultiHeadAttentionConfig::new(c.dim_model, c.n_heads)
@@ -38,54 +39,39 @@ impl CpuAttention {
             output: CpuLinear::new(&mha.output)?,
         })
     }
-
-    /// burn's `MultiHeadAttention::forward` at inference (no dropout), step for step, with the
-    /// projections through the packed linears.
-    fn forward(
-        &self,
-        mha: &MultiHeadAttention,
-        [query, key, value]: [Tensor<3>; 3],
-        key_padding_mask: Option<Tensor<2, Bool>>,
-    ) -> Tensor<3> {
-        let [b, s1, d] = query.dims();
-        let s2 = key.dims()[1];
-        let heads =
-            |t: Tensor<3>, s: usize| t.reshape([b, s, mha.n_heads, mha.d_k]).swap_dims(1, 2);
-        let q = heads(self.query.forward(&mha.query, query), s1);
-        let k = heads(self.key.forward(&mha.key, key), s2);
-        let v = heads(self.value.forward(&mha.value, value), s2);
-        let mut scores = q.matmul(k.transpose()).div_scalar((mha.d_k as f32).sqrt());
-        if let Some(m) = key_padding_mask {
-            scores = scores.mask_fill(m.reshape([b, 1, 1, s2]), mha.min_float);
-        }
-        let weights = if mha.quiet_softmax {
-            quiet_softmax(scores, 3)
-        } else {
-            softmax(scores, 3)
-        };
-        let context = weights.matmul(v).swap_dims(1, 2).reshape([b, s1, d]);
-        self.output.forward(&mha.output, context)
-    }
 }
 
-/// `mha(input).context`, through the packed projections when there are some.
+/// burn's `MultiHeadAttention::forward`, step for step, with the projections through the packed
+/// linears when there are some (inference on the CPU) and the attention weights' dropout through
+/// [`dropout`] (a no-op at inference).
 fn attend(
     mha: &MultiHeadAttention,
     cpu: Option<&CpuAttention>,
     [query, key, value]: [Tensor<3>; 3],
     key_padding_mask: Option<Tensor<2, Bool>>,
 ) -> Tensor<3> {
-    match cpu {
-        Some(c) => c.forward(mha, [query, key, value], key_padding_mask),
-        None => {
-            let input = MhaInput::new(query, key, value);
-            let input = match key_padding_mask {
-                Some(m) => input.mask_pad(m),
-                None => input,
-            };
-            mha.forward(input).context
-        }
+    let [b, s1, d] = query.dims();
+    let s2 = key.dims()[1];
+    let project = |packed: Option<&CpuLinear>, linear: &Linear, x: Tensor<3>| match packed {
+        Some(p) => p.forward(linear, x),
+        None => linear.forward(x),
+    };
+    let heads = |t: Tensor<3>, s: usize| t.reshape([b, s, mha.n_heads, mha.d_k]).swap_dims(1, 2);
+    let q = heads(project(cpu.map(|c| &c.query), &mha.query, query), s1);
+    let k = heads(project(cpu.map(|c| &c.key), &mha.key, key), s2);
+    let v = heads(project(cpu.map(|c| &c.value), &mha.value, value), s2);
+    let mut scores = q.matmul(k.transpose()).div_scalar((mha.d_k as f32).sqrt());
+    if let Some(m) = key_padding_mask {
+        scores = scores.mask_fill(m.reshape([b, 1, 1, s2]), mha.min_float);
     }
+    let weights = if mha.quiet_softmax {
+        quiet_softmax(scores, 3)
+    } else {
+        softmax(scores, 3)
+    };
+    let weights = dropout(&mha.dropout, weights);
+    let context = weights.matmul(v).swap_dims(1, 2).reshape([b, s1, d]);
+    project(cpu.map(|c| &c.output), &mha.output, context)
 }
 
 fn with_pos(x: &Tensor<3>, pos: Option<&Tensor<3>>) -> Tensor<3> {
@@ -139,7 +125,7 @@ impl FeedForward {
         };
         match &self.cpu {
             Some([_, l2]) => l2.forward(&self.linear2, h),
-            None => self.linear2.forward(self.dropout.forward(h)),
+            None => self.linear2.forward(dropout(&self.dropout, h)),
         }
     }
 }
@@ -200,14 +186,14 @@ impl EncoderLayer {
             [qk.clone(), qk, x],
             key_padding_mask,
         );
-        let x = skip + self.dropout1.forward(context);
+        let x = skip + dropout(&self.dropout1, context);
         let (skip, x) = if self.pre_norm {
             (x.clone(), self.norm2.forward(x))
         } else {
             let x = self.norm1.forward(x);
             (x.clone(), x)
         };
-        let x = skip + self.dropout2.forward(self.ff.forward(x));
+        let x = skip + dropout(&self.dropout2, self.ff.forward(x));
         if self.pre_norm {
             x
         } else {
@@ -313,10 +299,9 @@ impl DecoderLayer {
         };
         let qk = with_pos(&x, Some(query_pos));
         let x = skip
-            + self.dropout1.forward(
-                self.self_attn
-                    .forward(MhaInput::new(qk.clone(), qk, x))
-                    .context,
+            + dropout(
+                &self.dropout1,
+                attend(&self.self_attn, None, [qk.clone(), qk, x], None),
             );
         if self.pre_norm {
             (x.clone(), self.norm2.forward(x))
@@ -343,14 +328,14 @@ impl DecoderLayer {
             [q, k, memory.clone()],
             None,
         );
-        let x = skip + self.dropout2.forward(context);
+        let x = skip + dropout(&self.dropout2, context);
         let (skip, x) = if self.pre_norm {
             (x.clone(), self.norm3.forward(x))
         } else {
             let x = self.norm2.forward(x);
             (x.clone(), x)
         };
-        let x = skip + self.dropout3.forward(self.ff.forward(x));
+        let x = skip + dropout(&self.dropout3, self.ff.forward(x));
         if self.pre_norm {
             x
         } else {

@@ -92,8 +92,8 @@ pub fn run(
             out.latent.as_ref(),
             config.kl_weight,
         );
-        let grads = GradientsParams::from_grads(loss.loss.backward(), &model);
-        let norm = global_grad_norm(&model, &grads);
+        let mut grads = GradientsParams::from_grads(loss.loss.backward(), &model);
+        let norm = global_grad_norm(&model, &mut grads);
         model = optim.step(lr, model, grads, clip_coefficient(norm, 10.0));
         // Wait for the device: the step is done when the weights are.
         let _ = model.action_head.weight.val().into_data();

@@ -12,7 +12,8 @@ use std::path::Path;
 use act_model::weights::{Named, read_safetensors_f32, write_safetensors_f32};
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{DType, Device, Tensor, TensorData};
+use rayon::prelude::*;
 
 use crate::TrainError;
 
@@ -54,31 +55,67 @@ pub struct AdamW {
     /// Steps taken (torch's per-parameter `step`, the same for all here).
     pub step: u64,
     state: HashMap<String, Moments>,
+    /// See `Step::fused`.
+    fused: bool,
 }
 
 /// The global L2 norm of all gradients (torch's `total_norm` with norm_type 2).
-pub fn global_grad_norm<M: Module>(module: &M, grads: &GradientsParams) -> f64 {
+pub fn global_grad_norm<M: Module>(module: &M, grads: &mut GradientsParams) -> f64 {
     struct Norm<'a> {
-        grads: &'a GradientsParams,
+        grads: &'a mut GradientsParams,
         parts: Vec<Tensor<1>>,
+        /// Sum of squares of the gradients read in place on the CPU.
+        sum_sq: f64,
     }
     impl ModuleVisitor for Norm<'_> {
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            if let Some(g) = self.grads.get::<D>(param.id) {
-                self.parts.push(g.square().sum());
-            }
+            let Some(g) = self.grads.remove::<D>(param.id) else {
+                return;
+            };
+            let g = if on_cpu_f32(&g) {
+                let mut data = g.into_data();
+                self.sum_sq += sum_sq(as_f32(&mut data));
+                Tensor::from_data(data, &Device::flex())
+            } else {
+                self.parts.push(g.clone().square().sum());
+                g
+            };
+            self.grads.register(param.id, g);
         }
     }
     let mut n = Norm {
         grads,
         parts: Vec::new(),
+        sum_sq: 0.0,
     };
     module.visit(&mut n);
-    if n.parts.is_empty() {
-        return 0.0;
+    let mut sq = n.sum_sq;
+    if !n.parts.is_empty() {
+        sq += Tensor::cat(n.parts, 0).sum().into_scalar::<f32>() as f64;
     }
-    let sq = Tensor::cat(n.parts, 0).sum().into_scalar::<f32>() as f64;
     sq.sqrt()
+}
+
+/// Whether the tensor's values can be worked on in place as f32 on the CPU (`into_data` does not
+/// copy when the tensor holds its buffer alone, as gradients, moments and freshly unwrapped
+/// parameters do, and `from_data` takes the buffer back).
+fn on_cpu_f32<const D: usize>(t: &Tensor<D>) -> bool {
+    t.device() == Device::flex() && t.dtype() == DType::F32
+}
+
+fn as_f32(data: &mut TensorData) -> &mut [f32] {
+    // on_cpu_f32 checked the dtype.
+    data.as_mut_slice::<f32>()
+        .expect("an f32 tensor's data is f32")
+}
+
+/// Elements per parallel task in the fused passes.
+const CHUNK: usize = 1 << 15;
+
+fn sum_sq(v: &[f32]) -> f64 {
+    v.par_chunks(CHUNK)
+        .map(|c| c.iter().map(|&x| x as f64 * x as f64).sum::<f64>())
+        .sum()
 }
 
 /// torch's `clip_grad_norm_` factor: `min(1, max_norm / (total_norm + 1e-6))`; 1 when disabled.
@@ -98,6 +135,35 @@ struct Step<'a> {
     /// Gradient scale from clipping.
     scale: f64,
     step: u64,
+    /// The single-pass update on CPU tensors; off for the test that holds it to the tensor ops.
+    fused: bool,
+}
+
+/// One parameter's update factors, in f32 as the tensor ops apply them.
+#[derive(Clone, Copy)]
+struct Factors {
+    scale: f32,
+    decay: f32,
+    one_minus_b1: f32,
+    b2: f32,
+    one_minus_b2: f32,
+    bc2_sqrt: f32,
+    eps: f32,
+    step_size: f32,
+}
+
+impl Factors {
+    /// torch.optim.AdamW's single-tensor path for one element, in its order of operations
+    /// (the same as the tensor ops in `map_float`, so both give the same bits).
+    #[inline(always)]
+    fn update(&self, p: &mut f32, g: f32, m: &mut f32, v: &mut f32) {
+        let g = g * self.scale;
+        let decayed = *p * self.decay;
+        *m += (g - *m) * self.one_minus_b1;
+        *v = *v * self.b2 + g * g * self.one_minus_b2;
+        let denom = v.sqrt() / self.bc2_sqrt + self.eps;
+        *p = decayed - *m / denom * self.step_size;
+    }
 }
 
 impl ModuleMapper for Step<'_> {
@@ -118,34 +184,32 @@ impl ModuleMapper for Step<'_> {
         let n: usize = shape.iter().product();
         let require_grad = tensor.is_require_grad();
         let p = tensor.inner().reshape([n]);
-        let mut g = grad.reshape([n]);
-        if self.scale != 1.0 {
-            g = g * self.scale;
-        }
+        let g = grad.reshape([n]);
         let [b1, b2] = self.config.betas;
         let lr = self.lr.of(&path);
-        let m = self.state.remove(&path);
-        let (exp_avg, exp_avg_sq) = match m {
-            Some(m) => (m.exp_avg, m.exp_avg_sq),
-            None => (g.zeros_like(), g.zeros_like()),
-        };
-        // torch.optim.AdamW (single-tensor path), in its order of operations.
-        let p = p * (1.0 - lr * self.config.weight_decay);
-        let exp_avg = exp_avg.clone() + (g.clone() - exp_avg) * (1.0 - b1);
-        let exp_avg_sq = exp_avg_sq * b2 + g.clone() * g * (1.0 - b2);
         let t = self.step as i32;
-        let bc1 = 1.0 - b1.powi(t);
-        let bc2 = 1.0 - b2.powi(t);
-        let step_size = lr / bc1;
-        let denom = exp_avg_sq.clone().sqrt() / bc2.sqrt() + self.config.eps;
-        let p = p - exp_avg.clone() / denom * step_size;
-        self.state.insert(
-            path,
-            Moments {
-                exp_avg,
-                exp_avg_sq,
-            },
-        );
+        let (bc1, bc2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
+        let f = Factors {
+            scale: self.scale as f32,
+            decay: (1.0 - lr * self.config.weight_decay) as f32,
+            one_minus_b1: (1.0 - b1) as f32,
+            b2: b2 as f32,
+            one_minus_b2: (1.0 - b2) as f32,
+            bc2_sqrt: bc2.sqrt() as f32,
+            eps: self.config.eps as f32,
+            step_size: (lr / bc1) as f32,
+        };
+        let m = self.state.remove(&path);
+        let cpu = on_cpu_f32(&p)
+            && on_cpu_f32(&g)
+            && m.as_ref()
+                .is_none_or(|m| on_cpu_f32(&m.exp_avg) && on_cpu_f32(&m.exp_avg_sq));
+        let (p, moments) = if self.fused && cpu {
+            update_fused(p, g, m, f)
+        } else {
+            update_tensors(p, g, m, f)
+        };
+        self.state.insert(path, moments);
         let mut out = Tensor::from_inner(p.reshape(shape));
         if require_grad {
             out = out.require_grad();
@@ -154,12 +218,78 @@ impl ModuleMapper for Step<'_> {
     }
 }
 
+/// The update as burn tensor ops (any device).
+fn update_tensors(
+    p: Tensor<1>,
+    g: Tensor<1>,
+    m: Option<Moments>,
+    f: Factors,
+) -> (Tensor<1>, Moments) {
+    let g = g * f.scale;
+    let (exp_avg, exp_avg_sq) = match m {
+        Some(m) => (m.exp_avg, m.exp_avg_sq),
+        None => (g.zeros_like(), g.zeros_like()),
+    };
+    let p = p * f.decay;
+    let exp_avg = exp_avg.clone() + (g.clone() - exp_avg) * f.one_minus_b1;
+    let exp_avg_sq = exp_avg_sq * f.b2 + g.clone() * g * f.one_minus_b2;
+    let denom = exp_avg_sq.clone().sqrt() / f.bc2_sqrt + f.eps;
+    let p = p - exp_avg.clone() / denom * f.step_size;
+    (
+        p,
+        Moments {
+            exp_avg,
+            exp_avg_sq,
+        },
+    )
+}
+
+/// The update in one parallel pass over the CPU buffers, in place (all f32 on the CPU).
+fn update_fused(
+    p: Tensor<1>,
+    g: Tensor<1>,
+    m: Option<Moments>,
+    f: Factors,
+) -> (Tensor<1>, Moments) {
+    let n = p.dims()[0];
+    let data = |t: Tensor<1>| t.into_data();
+    let (mut pd, mut gd) = (data(p), data(g));
+    let (mut md, mut vd) = match m {
+        Some(m) => (data(m.exp_avg), data(m.exp_avg_sq)),
+        None => {
+            let zeros = || TensorData::new(vec![0f32; n], [n]);
+            (zeros(), zeros())
+        }
+    };
+    let gs: &[f32] = as_f32(&mut gd);
+    as_f32(&mut pd)
+        .par_chunks_mut(CHUNK)
+        .zip(gs.par_chunks(CHUNK))
+        .zip(as_f32(&mut md).par_chunks_mut(CHUNK))
+        .zip(as_f32(&mut vd).par_chunks_mut(CHUNK))
+        .for_each(|(((p, g), m), v)| {
+            for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m).zip(v) {
+                f.update(p, g, m, v);
+            }
+        });
+    let device = Device::flex();
+    let t = |d: TensorData| Tensor::<1>::from_data(d, &device);
+    (
+        t(pd),
+        Moments {
+            exp_avg: t(md),
+            exp_avg_sq: t(vd),
+        },
+    )
+}
+
 impl AdamW {
     pub fn new(config: AdamWConfig) -> Self {
         Self {
             config,
             step: 0,
             state: HashMap::new(),
+            fused: true,
         }
     }
 
@@ -181,6 +311,7 @@ impl AdamW {
             lr,
             scale,
             step: self.step,
+            fused: self.fused,
         })
     }
 
@@ -358,7 +489,7 @@ mod tests {
                 toy.head.weight.id,
                 t::<1>(&f, &format!("grad.{step}.head.weight"), &inner),
             );
-            let norm = global_grad_norm(&toy, &grads);
+            let norm = global_grad_norm(&toy, &mut grads);
             let want_norm = f["norm"].1[step] as f64;
             assert!(
                 (norm - want_norm).abs() < 1e-5 * want_norm,
@@ -392,6 +523,69 @@ mod tests {
         again.load(&p, opt.step, &toy, &device).unwrap();
         assert_eq!(again.step, 6);
         assert_eq!(again.state.len(), 2);
+    }
+
+    /// The single-pass CPU update gives the tensor ops' bits, moments included, over steps that
+    /// start from zero moments, with clipping and both learning rates.
+    #[test]
+    fn fused_update_is_the_tensor_update_bit_for_bit() {
+        let device = Device::flex().autodiff();
+        let inner = device.clone().inner();
+        let vals = |n: usize, k: f32| -> Vec<f32> {
+            (0..n)
+                .map(|i| ((i as f32 * 0.37 + k).sin()) * 0.1)
+                .collect()
+        };
+        let toy = || Toy {
+            backbone: Lin {
+                weight: Param::from_tensor(Tensor::from_data(
+                    TensorData::new(vals(70_000, 0.0), [700, 100]),
+                    &device,
+                )),
+            },
+            head: Vec1 {
+                weight: Param::from_tensor(Tensor::from_data(
+                    TensorData::new(vals(33, 1.0), [33]),
+                    &device,
+                )),
+            },
+        };
+        let config = AdamWConfig {
+            betas: [0.9, 0.999],
+            eps: 1e-8,
+            weight_decay: 1e-4,
+        };
+        let mut runs = Vec::new();
+        for fused in [true, false] {
+            let mut m = toy();
+            let mut opt = AdamW::new(config);
+            opt.fused = fused;
+            for step in 0..3 {
+                let mut grads = GradientsParams::new();
+                let g = |n: usize| {
+                    Tensor::<1>::from_data(TensorData::new(vals(n, step as f32 + 2.0), [n]), &inner)
+                };
+                grads.register(m.backbone.weight.id, g(70_000).reshape([700, 100]));
+                grads.register(m.head.weight.id, g(33));
+                let norm = global_grad_norm(&m, &mut grads);
+                let lr = GroupLr {
+                    lr: 1e-3,
+                    lr_backbone: 1e-4,
+                };
+                m = opt.step(lr, m, grads, clip_coefficient(norm, 1.0));
+            }
+            let bits = |t: Tensor<1>| t.into_data().try_into_vec::<f32>().unwrap();
+            let mut out = vec![
+                bits(m.backbone.weight.val().reshape([70_000])),
+                bits(m.head.weight.val()),
+            ];
+            for k in ["backbone.weight", "head.weight"] {
+                out.push(bits(opt.state[k].exp_avg.clone()));
+                out.push(bits(opt.state[k].exp_avg_sq.clone()));
+            }
+            runs.push(out);
+        }
+        assert_eq!(runs[0], runs[1]);
     }
 
     #[test]

@@ -332,8 +332,8 @@ impl Run {
                     last_checkpoint: last_ckpt,
                 });
             }
-            let grads = GradientsParams::from_grads(loss.loss.backward(), &model);
-            let norm = global_grad_norm(&model, &grads);
+            let mut grads = GradientsParams::from_grads(loss.loss.backward(), &model);
+            let norm = global_grad_norm(&model, &mut grads);
             if !norm.is_finite() {
                 return Err(TrainError::NonFinite {
                     step: step + 1,
