@@ -15,6 +15,7 @@
 pub mod act;
 pub mod backbone;
 pub mod config;
+pub mod cpu_conv;
 pub mod cpu_linear;
 pub mod cpu_trunk;
 pub mod cvae;

@@ -1,0 +1,572 @@
+//! The backbone's convolutions for training on the CPU: forward, input gradient and weight
+//! gradient as im2col and one `gemm` call each over a group of images, wired into burn's
+//! autodiff as a backend extension ([`TrainConv`]).
+//!
+//! burn Flex's own convolution ran a ResNet-18 training step's trunk (batch 8 at 96x128) in
+//! 118 ms forward and 300 ms backward, against PyTorch's 49 and 92: its backward goes through a
+//! transposed convolution and a per-image weight convolution whose gemms are thin (a third of the
+//! time in the 1-row microkernel), and layer3/layer4 maps of 48 and 12 pixels make per-image
+//! gemms thinner still. Here the images of a group share one gemm, with the image index folded
+//! into the pixel axis:
+//!
+//! - forward: `Y[Cout, N] = W[Cout, K] · col[K, N]`, `K = Cin·kh·kw`, `N = images · Ho·Wo`;
+//! - weight gradient: `dW[Cout, K] = dY[Cout, N] · col[K, N]^T`, accumulated over groups;
+//! - input gradient: `dcol[K, N] = W^T · dY`, scattered back by col2im, image by image.
+//!
+//! The gemm crate splits each call over the output tile, so every sum runs in a fixed order and
+//! a step gives the same bits on every run (exact resume depends on it).
+//!
+//! Only convolutions without bias, groups or dilation come here (all of ResNet-18's); the rest,
+//! and every other device, keep burn's `conv2d`.
+
+use burn::backend::autodiff::NodeId;
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::FlexTensor;
+use burn::backend::ops::{ConvOptions, ModuleOps};
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Backend, Flex, backend_extension};
+use burn::nn::PaddingConfig2d;
+use burn::nn::conv::Conv2d;
+use burn::tensor::{DType, Device, Tensor, TensorData};
+use rayon::prelude::*;
+
+/// At most this many floats of im2col matrix per gemm group (64 MB); a group has at least one
+/// image. The unit tests use a small bound so that they see groups of one and of several images.
+#[cfg(not(test))]
+const GROUP_COL_FLOATS: usize = 16 << 20;
+#[cfg(test)]
+const GROUP_COL_FLOATS: usize = 20_000;
+
+/// `conv.forward(x)` through [`TrainConv`] on the Flex device when the convolution is one it
+/// handles; burn's otherwise.
+pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let [kh, kw] = conv.kernel_size;
+    let padding = match conv.padding {
+        PaddingConfig2d::Explicit(ph, pw, ph2, pw2) if ph == pw && ph == ph2 && pw == pw2 => ph,
+        PaddingConfig2d::Valid => 0,
+        _ => return conv.forward(x),
+    };
+    let plain = conv.bias.is_none()
+        && conv.groups == 1
+        && conv.dilation == [1, 1]
+        && kh == kw
+        && conv.stride[0] == conv.stride[1];
+    if !plain || x.device().inner() != Device::flex() || x.dtype() != DType::F32 {
+        return conv.forward(x);
+    }
+    let out = <burn::backend::Dispatch as TrainConv>::act_conv2d(
+        x.into_dispatch(),
+        conv.weight.val().into_dispatch(),
+        conv.stride[0],
+        padding,
+    );
+    Tensor::from_dispatch(out)
+}
+
+/// A square-kernel, bias-free, ungrouped 2-D convolution and its two gradients, NCHW.
+#[backend_extension(Flex, Autodiff)]
+pub trait TrainConv: Backend {
+    /// `x [B, Cin, H, W]` with `weight [Cout, Cin, k, k]`.
+    fn act_conv2d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self>;
+    /// The gradient with respect to `x` (only its shape is read) from the output's `grad`.
+    fn act_conv2d_x_backward(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self>;
+    /// The gradient with respect to `weight` from the output's `grad`.
+    fn act_conv2d_weight_backward(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self>;
+}
+
+fn options(stride: usize, padding: usize) -> ConvOptions<2> {
+    ConvOptions::new([stride, stride], [padding, padding], [1, 1], 1)
+}
+
+impl TrainConv for Flex {
+    fn act_conv2d(x: FlexTensor, weight: FlexTensor, stride: usize, padding: usize) -> FlexTensor {
+        let g = Geometry::new(&x, &weight, stride, padding);
+        let (x, w) = (f32s(&x), f32s(&weight));
+        let mut y = vec![0f32; g.batch * g.cout * g.pixels()];
+        for images in g.groups() {
+            let n = images.len() * g.pixels();
+            let col = g.im2col(&x, images.clone());
+            let mut y_cn = vec![0f32; g.cout * n];
+            // Y[Cout, N] = W[Cout, K] · col[K, N]
+            gemm(
+                [g.cout, n, g.k()],
+                (&mut y_cn, n, false),
+                (&w, 1, g.k()),
+                (&col, 1, n),
+            );
+            g.scatter_images(&y_cn, &mut y, images);
+        }
+        tensor(y, [g.batch, g.cout, g.out_h, g.out_w])
+    }
+
+    fn act_conv2d_x_backward(
+        x: FlexTensor,
+        weight: FlexTensor,
+        grad: FlexTensor,
+        stride: usize,
+        padding: usize,
+    ) -> FlexTensor {
+        let g = Geometry::new(&x, &weight, stride, padding);
+        let (w, dy) = (f32s(&weight), f32s(&grad));
+        let mut dx = vec![0f32; g.batch * g.cin * g.h * g.w];
+        for images in g.groups() {
+            let n = images.len() * g.pixels();
+            let dy_cn = g.gather_images(&dy, images.clone());
+            let mut dcol = vec![0f32; g.k() * n];
+            // dcol[K, N] = W^T[K, Cout] · dY[Cout, N]
+            gemm(
+                [g.k(), n, g.cout],
+                (&mut dcol, n, false),
+                (&w, g.k(), 1),
+                (&dy_cn, 1, n),
+            );
+            g.col2im(&dcol, &mut dx, images);
+        }
+        tensor(dx, [g.batch, g.cin, g.h, g.w])
+    }
+
+    fn act_conv2d_weight_backward(
+        x: FlexTensor,
+        weight: FlexTensor,
+        grad: FlexTensor,
+        stride: usize,
+        padding: usize,
+    ) -> FlexTensor {
+        let g = Geometry::new(&x, &weight, stride, padding);
+        let (x, dy) = (f32s(&x), f32s(&grad));
+        let mut dw = vec![0f32; g.cout * g.k()];
+        for (i, images) in g.groups().enumerate() {
+            let n = images.len() * g.pixels();
+            let col = g.im2col(&x, images.clone());
+            let dy_cn = g.gather_images(&dy, images);
+            // dW[Cout, K] (+)= dY[Cout, N] · col^T[N, K]
+            gemm(
+                [g.cout, g.k(), n],
+                (&mut dw, g.k(), i > 0),
+                (&dy_cn, 1, n),
+                (&col, n, 1),
+            );
+        }
+        tensor(dw, [g.cout, g.cin, g.kernel, g.kernel])
+    }
+}
+
+impl<B: Backend + TrainConv, C: CheckpointStrategy> TrainConv for Autodiff<B, C> {
+    fn act_conv2d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self> {
+        /// burn's own `Conv2DNoBias` backward step, on [`TrainConv`]'s gradients.
+        #[derive(Debug)]
+        struct ConvBackward;
+
+        impl<B: Backend + TrainConv> Backward<B, 2> for ConvBackward {
+            type State = (NodeId, NodeId, usize, usize);
+
+            fn backward(
+                self,
+                ops: Ops<Self::State, 2>,
+                grads: &mut Gradients,
+                checkpointer: &mut Checkpointer,
+            ) {
+                let [node_x, node_weight] = ops.parents;
+                let grad = grads.consume::<B>(&ops.node);
+                let (x_state, weight_state, stride, padding) = ops.state;
+                let x = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(x_state);
+                let weight =
+                    checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(weight_state);
+                if let Some(node) = node_x {
+                    let dx = B::act_conv2d_x_backward(
+                        x.clone(),
+                        weight.clone(),
+                        grad.clone(),
+                        stride,
+                        padding,
+                    );
+                    grads.register::<B>(node.id, dx);
+                }
+                if let Some(node) = node_weight {
+                    let dw = B::act_conv2d_weight_backward(x, weight, grad, stride, padding);
+                    grads.register::<B>(node.id, dw);
+                }
+            }
+        }
+
+        match ConvBackward
+            .prepare::<C>([x.node(), weight.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let x_state = prep.checkpoint(&x);
+                let weight_state = prep.checkpoint(&weight);
+                prep.finish(
+                    (x_state, weight_state, stride, padding),
+                    B::act_conv2d(x.into_primitive(), weight.into_primitive(), stride, padding),
+                )
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::act_conv2d(
+                x.into_primitive(),
+                weight.into_primitive(),
+                stride,
+                padding,
+            )),
+        }
+    }
+
+    // Second derivatives are not needed by training; burn's ops give them if they ever are.
+    fn act_conv2d_x_backward(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self> {
+        <Self as ModuleOps<Self>>::conv2d_x_backward(x, weight, grad, options(stride, padding))
+    }
+
+    fn act_conv2d_weight_backward(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self> {
+        <Self as ModuleOps<Self>>::conv2d_weight_backward(x, weight, grad, options(stride, padding))
+    }
+}
+
+/// A Flex tensor's values, contiguous (a copy only when they are not).
+fn f32s(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
+    match t.as_slice::<f32>() {
+        Some(s) => std::borrow::Cow::Borrowed(s),
+        None => std::borrow::Cow::Owned(
+            t.to_contiguous()
+                .into_data()
+                .try_into_vec::<f32>()
+                .expect("act_conv2d is only called on f32 tensors"),
+        ),
+    }
+}
+
+fn tensor<const D: usize>(values: Vec<f32>, shape: [usize; D]) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, shape))
+}
+
+/// `dst[m, n] (+)= lhs[m, k] · rhs[k, n]`, dst row-major with row stride `dst.1` (added to when
+/// `dst.2`), the operands given by (slice, column stride, row stride) so a transpose is a swap of
+/// strides.
+fn gemm(
+    [m, n, k]: [usize; 3],
+    dst: (&mut [f32], usize, bool),
+    lhs: (&[f32], usize, usize),
+    rhs: (&[f32], usize, usize),
+) {
+    let span = |rows: usize, cols: usize, cs: usize, rs: usize| {
+        (rows.max(1) - 1) * rs + (cols.max(1) - 1) * cs + 1
+    };
+    assert!(dst.0.len() >= span(m, n, 1, dst.1));
+    assert!(lhs.0.len() >= span(m, k, lhs.1, lhs.2));
+    assert!(rhs.0.len() >= span(k, n, rhs.1, rhs.2));
+    // SAFETY: the asserts above keep every index the strides reach inside the slices.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.0.as_mut_ptr(),
+            1,
+            dst.1 as isize,
+            dst.2,
+            lhs.0.as_ptr(),
+            lhs.1 as isize,
+            lhs.2 as isize,
+            rhs.0.as_ptr(),
+            rhs.1 as isize,
+            rhs.2 as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::Rayon(rayon::current_num_threads()),
+        );
+    }
+}
+
+/// Shapes of one convolution.
+#[derive(Debug, Clone, Copy)]
+struct Geometry {
+    batch: usize,
+    cin: usize,
+    h: usize,
+    w: usize,
+    cout: usize,
+    kernel: usize,
+    stride: usize,
+    padding: usize,
+    out_h: usize,
+    out_w: usize,
+}
+
+impl Geometry {
+    fn new(x: &FlexTensor, weight: &FlexTensor, stride: usize, padding: usize) -> Self {
+        let xs = x.layout().shape();
+        let ws = weight.layout().shape();
+        let (batch, cin, h, w) = (xs[0], xs[1], xs[2], xs[3]);
+        let (cout, kernel) = (ws[0], ws[2]);
+        assert_eq!(ws[1], cin, "act_conv2d: weight channels vs input channels");
+        let out = |len: usize| (len + 2 * padding - kernel) / stride + 1;
+        Self {
+            batch,
+            cin,
+            h,
+            w,
+            cout,
+            kernel,
+            stride,
+            padding,
+            out_h: out(h),
+            out_w: out(w),
+        }
+    }
+
+    fn k(&self) -> usize {
+        self.cin * self.kernel * self.kernel
+    }
+
+    fn pixels(&self) -> usize {
+        self.out_h * self.out_w
+    }
+
+    /// Consecutive image ranges whose im2col fits GROUP_COL_FLOATS (at least one image each).
+    fn groups(&self) -> impl Iterator<Item = std::ops::Range<usize>> + use<> {
+        let per = (GROUP_COL_FLOATS / (self.k() * self.pixels()).max(1)).max(1);
+        let batch = self.batch;
+        (0..batch.div_ceil(per)).map(move |i| i * per..((i + 1) * per).min(batch))
+    }
+
+    /// The outputs `o` along an axis of `len` inputs whose tap `k` reads inside the input
+    /// (`o · stride + k - padding` in `0..len`), and the input index of the first.
+    fn valid(&self, k: usize, len: usize, outputs: usize) -> (std::ops::Range<usize>, usize) {
+        let s = self.stride;
+        let lo = self.padding.saturating_sub(k).div_ceil(s);
+        let hi = (len + self.padding)
+            .saturating_sub(k)
+            .div_ceil(s)
+            .min(outputs);
+        let lo = lo.min(hi);
+        (lo..hi, (lo * s + k).saturating_sub(self.padding))
+    }
+
+    /// `col[K, N]`: row `(ci, ky, kx)`, column `(image - first) · P + oy · Wo + ox`.
+    fn im2col(&self, x: &[f32], images: std::ops::Range<usize>) -> Vec<f32> {
+        let (p, kk, s) = (self.pixels(), self.kernel * self.kernel, self.stride);
+        let n = images.len() * p;
+        let mut col = vec![0f32; self.k() * n];
+        col.par_chunks_mut(n).enumerate().for_each(|(r, row)| {
+            let (ci, ky, kx) = (r / kk, r % kk / self.kernel, r % self.kernel);
+            let (oys, iy0) = self.valid(ky, self.h, self.out_h);
+            let (oxs, ix0) = self.valid(kx, self.w, self.out_w);
+            for (j, b) in images.clone().enumerate() {
+                let plane = &x[(b * self.cin + ci) * self.h * self.w..][..self.h * self.w];
+                for (t, oy) in oys.clone().enumerate() {
+                    let src = &plane[(iy0 + t * s) * self.w + ix0..];
+                    let dst = &mut row[j * p + oy * self.out_w..][oxs.clone()];
+                    if s == 1 {
+                        dst.copy_from_slice(&src[..dst.len()]);
+                    } else {
+                        for (d, v) in dst.iter_mut().zip(src.iter().step_by(s)) {
+                            *d = *v;
+                        }
+                    }
+                }
+            }
+        });
+        col
+    }
+
+    /// Adds `dcol[K, N]` back into the input gradient's planes of `images`.
+    fn col2im(&self, dcol: &[f32], dx: &mut [f32], images: std::ops::Range<usize>) {
+        let (p, kk, hw, s) = (
+            self.pixels(),
+            self.kernel * self.kernel,
+            self.h * self.w,
+            self.stride,
+        );
+        let n = images.len() * p;
+        let first = images.start;
+        dx[first * self.cin * hw..images.end * self.cin * hw]
+            .par_chunks_mut(hw)
+            .enumerate()
+            .for_each(|(plane_index, plane)| {
+                let (j, ci) = (plane_index / self.cin, plane_index % self.cin);
+                for t in 0..kk {
+                    let (ky, kx) = (t / self.kernel, t % self.kernel);
+                    let (oys, iy0) = self.valid(ky, self.h, self.out_h);
+                    let (oxs, ix0) = self.valid(kx, self.w, self.out_w);
+                    let row = &dcol[(ci * kk + t) * n + j * p..][..p];
+                    for (u, oy) in oys.clone().enumerate() {
+                        let dst = &mut plane[(iy0 + u * s) * self.w + ix0..];
+                        let src = &row[oy * self.out_w..][oxs.clone()];
+                        if s == 1 {
+                            for (d, v) in dst.iter_mut().zip(src) {
+                                *d += v;
+                            }
+                        } else {
+                            for (d, v) in dst.iter_mut().step_by(s).zip(src) {
+                                *d += v;
+                            }
+                        }
+                    }
+                }
+            });
+    }
+
+    /// `y[b, co, :] = y_cn[co, (b - first) · P ..]` for the group's images.
+    fn scatter_images(&self, y_cn: &[f32], y: &mut [f32], images: std::ops::Range<usize>) {
+        let (p, n) = (self.pixels(), images.len() * self.pixels());
+        y[images.start * self.cout * p..images.end * self.cout * p]
+            .par_chunks_mut(p)
+            .enumerate()
+            .for_each(|(i, dst)| {
+                let (j, co) = (i / self.cout, i % self.cout);
+                dst.copy_from_slice(&y_cn[co * n + j * p..][..p]);
+            });
+    }
+
+    /// `dy_cn[co, (b - first) · P ..] = dy[b, co, :]`.
+    fn gather_images(&self, dy: &[f32], images: std::ops::Range<usize>) -> Vec<f32> {
+        let (p, n) = (self.pixels(), images.len() * self.pixels());
+        let mut out = vec![0f32; self.cout * n];
+        out.par_chunks_mut(n).enumerate().for_each(|(co, row)| {
+            for (j, b) in images.clone().enumerate() {
+                row[j * p..][..p].copy_from_slice(&dy[(b * self.cout + co) * p..][..p]);
+            }
+        });
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::conv::Conv2dConfig;
+
+    fn vals<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().try_into_vec::<f32>().unwrap()
+    }
+
+    fn close(a: &[f32], b: &[f32], tol: f32, what: &str) {
+        assert_eq!(a.len(), b.len(), "{what}");
+        let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1.0);
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!((x - y).abs() <= tol * scale, "{what}[{i}]: {x} vs {y}");
+        }
+    }
+
+    /// Output, input gradient and weight gradient against burn's own conv2d on the autodiff
+    /// device, for every kind of convolution in ResNet-18 (7x7/2 pad 3, 3x3/1 and 3x3/2 pad 1,
+    /// 1x1/2 pad 0), odd sizes, and a batch in one gemm group or in several (the first and last
+    /// cases).
+    #[test]
+    fn matches_burns_conv2d_and_its_gradients() {
+        let device = Device::flex().autodiff();
+        for (cin, cout, k, stride, pad, [b, h, w]) in [
+            (3, 8, 7, 2, 3, [2, 19, 23]),
+            (5, 6, 3, 1, 1, [3, 9, 11]),
+            (4, 7, 3, 2, 1, [2, 10, 13]),
+            (6, 5, 1, 2, 0, [2, 9, 8]),
+            (16, 12, 3, 1, 1, [3, 12, 14]),
+        ] {
+            let conv = Conv2dConfig::new([cin, cout], [k, k])
+                .with_stride([stride, stride])
+                .with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad))
+                .with_bias(false)
+                .init(&device);
+            let n = b * cin * h * w;
+            let xv: Vec<f32> = (0..n)
+                .map(|i| ((i * 7919 % 1000) as f32 / 500.0) - 1.0)
+                .collect();
+            let x = || {
+                Tensor::<4>::from_data(TensorData::new(xv.clone(), [b, cin, h, w]), &device)
+                    .require_grad()
+            };
+            let (x1, x2) = (x(), x());
+            let y_ours = conv2d(&conv, x1.clone());
+            let y_burn = conv.forward(x2.clone());
+            let what = format!("{cin}->{cout} k{k} s{stride} p{pad} {b}x{h}x{w}");
+            assert_eq!(y_ours.dims(), y_burn.dims(), "{what}");
+            // A weighted sum, so each output element has its own gradient.
+            let dims = y_burn.dims();
+            let m = dims.iter().product::<usize>();
+            let wts = Tensor::<4>::from_data(
+                TensorData::new((0..m).map(|i| (i % 13) as f32 - 6.0).collect(), dims),
+                &device,
+            );
+            close(
+                &vals(y_ours.clone()),
+                &vals(y_burn.clone()),
+                1e-5,
+                &format!("{what} output"),
+            );
+            let g_ours = (y_ours * wts.clone()).sum().backward();
+            let g_burn = (y_burn * wts).sum().backward();
+            close(
+                &vals(x1.grad(&g_ours).unwrap()),
+                &vals(x2.grad(&g_burn).unwrap()),
+                1e-5,
+                &format!("{what} dx"),
+            );
+            close(
+                &vals(conv.weight.val().grad(&g_ours).unwrap()),
+                &vals(conv.weight.val().grad(&g_burn).unwrap()),
+                1e-5,
+                &format!("{what} dw"),
+            );
+        }
+    }
+
+    #[test]
+    fn groups_cover_the_batch() {
+        let g = Geometry {
+            batch: 7,
+            cin: 4,
+            h: 20,
+            w: 30,
+            cout: 8,
+            kernel: 3,
+            stride: 1,
+            padding: 1,
+            out_h: 20,
+            out_w: 30,
+        };
+        let groups: Vec<_> = g.groups().collect();
+        assert!(groups.len() > 1);
+        assert_eq!(groups.first().unwrap().start, 0);
+        assert_eq!(groups.last().unwrap().end, 7);
+        assert!(groups.windows(2).all(|w| w[0].end == w[1].start));
+    }
+}
