@@ -33,6 +33,9 @@ use burn::nn::conv::Conv2d;
 use burn::tensor::{DType, Device, Tensor, TensorData};
 use rayon::prelude::*;
 
+use crate::cpu_trunk::{WINOGRAD_MIN_PIXELS, winograd_tile};
+use crate::winograd;
+
 /// At most this many floats of im2col matrix per gemm group (64 MB); a group has at least one
 /// image. The unit tests use a small bound so that they see groups of one and of several images.
 #[cfg(not(test))]
@@ -102,6 +105,10 @@ impl TrainConv for Flex {
     fn act_conv2d(x: FlexTensor, weight: FlexTensor, stride: usize, padding: usize) -> FlexTensor {
         let g = Geometry::new(&x, &weight, stride, padding);
         let (x, w) = (f32s(&x), f32s(&weight));
+        if g.winograd() {
+            let y = winograd_nchw(&x, &w, g.batch, g.cin, g.cout, g.h, g.w);
+            return tensor(y, [g.batch, g.cout, g.out_h, g.out_w]);
+        }
         let mut y = vec![0f32; g.batch * g.cout * g.pixels()];
         for images in g.groups() {
             let n = images.len() * g.pixels();
@@ -128,6 +135,13 @@ impl TrainConv for Flex {
     ) -> FlexTensor {
         let g = Geometry::new(&x, &weight, stride, padding);
         let (w, dy) = (f32s(&weight), f32s(&grad));
+        if g.winograd() {
+            // A 3x3 stride-1 pad-1 convolution's input gradient is the same convolution of the
+            // output gradient with the kernel flipped and its channel axes swapped.
+            let flipped = flip_kernel(&w, g.cout, g.cin);
+            let dx = winograd_nchw(&dy, &flipped, g.batch, g.cout, g.cin, g.h, g.w);
+            return tensor(dx, [g.batch, g.cin, g.h, g.w]);
+        }
         let mut dx = vec![0f32; g.batch * g.cin * g.h * g.w];
         for images in g.groups() {
             let n = images.len() * g.pixels();
@@ -258,6 +272,73 @@ impl<B: Backend + TrainConv, C: CheckpointStrategy> TrainConv for Autodiff<B, C>
     }
 }
 
+/// `w'[ci][co][ky][kx] = w[co][ci][2 - ky][2 - kx]` for a `[cout][cin][3][3]` kernel.
+fn flip_kernel(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
+    let mut out = vec![0f32; w.len()];
+    for co in 0..cout {
+        for ci in 0..cin {
+            let src = &w[(co * cin + ci) * 9..][..9];
+            let dst = &mut out[(ci * cout + co) * 9..][..9];
+            for (t, d) in dst.iter_mut().enumerate() {
+                *d = src[8 - t];
+            }
+        }
+    }
+    out
+}
+
+/// A 3x3 stride-1 pad-1 convolution of NCHW `x` with `w` (`[cout][cin][3][3]`) by
+/// [`winograd`], image by image through NHWC.
+fn winograd_nchw(
+    x: &[f32],
+    w: &[f32],
+    batch: usize,
+    cin: usize,
+    cout: usize,
+    h: usize,
+    width: usize,
+) -> Vec<f32> {
+    let hw = h * width;
+    let weights = winograd::Weights::new(w, cin, cout, winograd_tile(cout));
+    let bias = vec![0f32; cout];
+    let conv = winograd::Conv {
+        h,
+        w: width,
+        cin,
+        cout,
+        weights: &weights,
+        bias: &bias,
+        relu: false,
+    };
+    let mut y = vec![0f32; batch * cout * hw];
+    let (mut x_hwc, mut y_hwc) = (vec![0f32; hw * cin], vec![0f32; hw * cout]);
+    for (b, y_b) in y.chunks_exact_mut(cout * hw).enumerate() {
+        transpose(&x[b * cin * hw..][..cin * hw], cin, hw, &mut x_hwc);
+        conv.run(&x_hwc, None, &mut y_hwc);
+        transpose(&y_hwc, hw, cout, y_b);
+    }
+    y
+}
+
+/// `dst[c][r] = src[r][c]` for a `rows x cols` row-major `src`, in parallel over blocks of
+/// destination rows.
+fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
+    const BLOCK: usize = 64;
+    dst.par_chunks_mut(BLOCK * rows)
+        .enumerate()
+        .for_each(|(cb, block)| {
+            let c0 = cb * BLOCK;
+            for r0 in (0..rows).step_by(BLOCK) {
+                for c in c0..(c0 + BLOCK).min(cols) {
+                    let d = &mut block[(c - c0) * rows..][..rows];
+                    for r in r0..(r0 + BLOCK).min(rows) {
+                        d[r] = src[r * cols + c];
+                    }
+                }
+            }
+        });
+}
+
 /// A Flex tensor's values, contiguous (a copy only when they are not).
 fn f32s(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
     match t.as_slice::<f32>() {
@@ -351,6 +432,16 @@ impl Geometry {
             out_h: out(h),
             out_w: out(w),
         }
+    }
+
+    /// Whether the forward and input gradient take [`winograd`]: the trunk's 3x3 stride-1
+    /// convolutions, on maps large enough to fill its tiles (as at inference).
+    fn winograd(&self) -> bool {
+        self.kernel == 3
+            && self.stride == 1
+            && self.padding == 1
+            && winograd::supports(self.cin, self.cout)
+            && self.h * self.w >= WINOGRAD_MIN_PIXELS
     }
 
     fn k(&self) -> usize {
@@ -500,6 +591,9 @@ mod tests {
             (4, 7, 3, 2, 1, [2, 10, 13]),
             (6, 5, 1, 2, 0, [2, 9, 8]),
             (16, 12, 3, 1, 1, [3, 12, 14]),
+            // Winograd (16-channel multiples, at least WINOGRAD_MIN_PIXELS): F(4x4) and F(2x2).
+            (16, 32, 3, 1, 1, [2, 17, 19]),
+            (32, 512, 3, 1, 1, [2, 16, 17]),
         ] {
             let conv = Conv2dConfig::new([cin, cout], [k, k])
                 .with_stride([stride, stride])
@@ -518,6 +612,9 @@ mod tests {
             let y_ours = conv2d(&conv, x1.clone());
             let y_burn = conv.forward(x2.clone());
             let what = format!("{cin}->{cout} k{k} s{stride} p{pad} {b}x{h}x{w}");
+            // Winograd's transforms add fp32 rounding (F(4x4)'s coefficients reach 8 and 1/24).
+            let winograd = k == 3 && stride == 1 && h * w >= WINOGRAD_MIN_PIXELS && cin % 16 == 0;
+            let tol = if winograd { 1e-4 } else { 1e-5 };
             assert_eq!(y_ours.dims(), y_burn.dims(), "{what}");
             // A weighted sum, so each output element has its own gradient.
             let dims = y_burn.dims();
@@ -529,7 +626,7 @@ mod tests {
             close(
                 &vals(y_ours.clone()),
                 &vals(y_burn.clone()),
-                1e-5,
+                tol,
                 &format!("{what} output"),
             );
             let g_ours = (y_ours * wts.clone()).sum().backward();
@@ -537,7 +634,7 @@ mod tests {
             close(
                 &vals(x1.grad(&g_ours).unwrap()),
                 &vals(x2.grad(&g_burn).unwrap()),
-                1e-5,
+                tol,
                 &format!("{what} dx"),
             );
             close(

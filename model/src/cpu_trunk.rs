@@ -49,12 +49,12 @@ struct PackedConv {
 
 /// Maps of at least this many pixels per image take the Winograd path (on smaller ones, im2col
 /// measured as fast or faster).
-const WINOGRAD_MIN_PIXELS: usize = 256;
+pub(crate) const WINOGRAD_MIN_PIXELS: usize = 256;
 
 /// F(4x4, 3x3), but F(2x2, 3x3) on layer4 (512 channels): there the two measured about as fast
 /// (`cargo run -p act-model --example time_conv3x3`), and F(2x2, 3x3)'s transformed weights are
 /// 16/9 of the originals instead of 36/9 (about 110 MB less for layer4).
-fn winograd_tile(cout: usize) -> winograd::Tile {
+pub(crate) fn winograd_tile(cout: usize) -> winograd::Tile {
     if cout >= 512 {
         winograd::Tile::F2
     } else {

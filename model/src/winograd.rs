@@ -206,26 +206,41 @@ impl Weights {
     }
 }
 
+/// `U = G g Gt` for every channel pair, as `[N²][cin][cout]`. Training transforms the weights
+/// at every step, so both passes run in parallel: the transforms by input channel into
+/// `[cin][N²][cout]` (a block small enough for L2 each), then whole `cout` rows into place.
 fn transform_weights<const M: usize, const N: usize, T: Transform<M, N>>(
     w: &[f32],
     cin: usize,
     cout: usize,
 ) -> Vec<f32> {
-    let mut u = vec![0f32; N * N * cin * cout];
-    for co in 0..cout {
-        for ci in 0..cin {
-            let g = |ky: usize, kx: usize| w[((co * cin + ci) * 3 + ky) * 3 + kx];
-            // G g (N x 3), column by column, then (G g) Gt row by row.
-            let cols: [[f32; N]; 3] =
-                std::array::from_fn(|kx| T::weight([0, 1, 2].map(|ky| g(ky, kx))));
-            for i in 0..N {
-                let row = T::weight([cols[0][i], cols[1][i], cols[2][i]]);
-                for (j, v) in row.into_iter().enumerate() {
-                    u[((i * N + j) * cin + ci) * cout + co] = v;
+    let points = N * N;
+    let mut by_cin = vec![0f32; cin * points * cout];
+    by_cin
+        .par_chunks_mut(points * cout)
+        .enumerate()
+        .for_each(|(ci, block)| {
+            for co in 0..cout {
+                let g = &w[(co * cin + ci) * 9..][..9];
+                // G g (N x 3), column by column, then (G g) Gt row by row.
+                let cols: [[f32; N]; 3] =
+                    std::array::from_fn(|kx| T::weight([g[kx], g[3 + kx], g[6 + kx]]));
+                for i in 0..N {
+                    let row = T::weight([cols[0][i], cols[1][i], cols[2][i]]);
+                    for (j, v) in row.into_iter().enumerate() {
+                        block[(i * N + j) * cout + co] = v;
+                    }
                 }
             }
-        }
-    }
+        });
+    let mut u = vec![0f32; points * cin * cout];
+    u.par_chunks_mut(cin * cout)
+        .enumerate()
+        .for_each(|(p, dst)| {
+            for (ci, row) in dst.chunks_exact_mut(cout).enumerate() {
+                row.copy_from_slice(&by_cin[(ci * points + p) * cout..][..cout]);
+            }
+        });
     u
 }
 
