@@ -9,6 +9,7 @@ use burn::tensor::{Bool, Device, Distribution, Tensor};
 use crate::ModelError;
 use crate::backbone::{FEATURE_CHANNELS, ResNet18};
 use crate::config::ActConfig;
+use crate::cpu_conv::conv2d;
 use crate::cpu_trunk::CpuVisionTrunk;
 use crate::cvae::{Latent, VaeEncoder};
 use crate::position::sine_2d;
@@ -214,8 +215,7 @@ impl Act {
                     _ => {
                         let feat = backbone.forward(img.clone());
                         let [_, _, h, w] = feat.dims();
-                        let feat = proj
-                            .forward(feat)
+                        let feat = conv2d(proj, feat)
                             .reshape([batch, d, h * w])
                             .swap_dims(1, 2);
                         (feat, [h, w])

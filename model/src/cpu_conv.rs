@@ -16,8 +16,8 @@
 //! The gemm crate splits each call over the output tile, so every sum runs in a fixed order and
 //! a step gives the same bits on every run (exact resume depends on it).
 //!
-//! Only convolutions without bias, groups or dilation come here (all of ResNet-18's); the rest,
-//! and every other device, keep burn's `conv2d`.
+//! Only square convolutions without groups or dilation come here (all of ResNet-18's and the
+//! 1x1 input projection); the rest, and every other device, keep burn's `conv2d`.
 
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
@@ -44,7 +44,7 @@ const GROUP_COL_FLOATS: usize = 16 << 20;
 const GROUP_COL_FLOATS: usize = 20_000;
 
 /// `conv.forward(x)` through [`TrainConv`] on the Flex device when the convolution is one it
-/// handles; burn's otherwise.
+/// handles (a bias is added after it); burn's otherwise.
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     let [kh, kw] = conv.kernel_size;
     let padding = match conv.padding {
@@ -52,11 +52,8 @@ pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
         PaddingConfig2d::Valid => 0,
         _ => return conv.forward(x),
     };
-    let plain = conv.bias.is_none()
-        && conv.groups == 1
-        && conv.dilation == [1, 1]
-        && kh == kw
-        && conv.stride[0] == conv.stride[1];
+    let plain =
+        conv.groups == 1 && conv.dilation == [1, 1] && kh == kw && conv.stride[0] == conv.stride[1];
     if !plain || x.device().inner() != Device::flex() || x.dtype() != DType::F32 {
         return conv.forward(x);
     }
@@ -66,7 +63,14 @@ pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
         conv.stride[0],
         padding,
     );
-    Tensor::from_dispatch(out)
+    let y: Tensor<4> = Tensor::from_dispatch(out);
+    match &conv.bias {
+        Some(b) => {
+            let c = b.dims()[0];
+            y + b.val().reshape([1, c, 1, 1])
+        }
+        None => y,
+    }
 }
 
 /// A square-kernel, bias-free, ungrouped 2-D convolution and its two gradients, NCHW.
@@ -580,8 +584,8 @@ mod tests {
 
     /// Output, input gradient and weight gradient against burn's own conv2d on the autodiff
     /// device, for every kind of convolution in ResNet-18 (7x7/2 pad 3, 3x3/1 and 3x3/2 pad 1,
-    /// 1x1/2 pad 0), odd sizes, and a batch in one gemm group or in several (the first and last
-    /// cases).
+    /// 1x1/2 pad 0, and the 1x1 input projection with its bias), odd sizes, and a batch in one
+    /// gemm group or in several.
     #[test]
     fn matches_burns_conv2d_and_its_gradients() {
         let device = Device::flex().autodiff();
@@ -594,11 +598,13 @@ mod tests {
             // Winograd (16-channel multiples, at least WINOGRAD_MIN_PIXELS): F(4x4) and F(2x2).
             (16, 32, 3, 1, 1, [2, 17, 19]),
             (32, 512, 3, 1, 1, [2, 16, 17]),
+            // The input projection: 1x1 with a bias.
+            (8, 6, 1, 1, 0, [2, 3, 4]),
         ] {
             let conv = Conv2dConfig::new([cin, cout], [k, k])
                 .with_stride([stride, stride])
                 .with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad))
-                .with_bias(false)
+                .with_bias(k == 1 && stride == 1)
                 .init(&device);
             let n = b * cin * h * w;
             let xv: Vec<f32> = (0..n)
@@ -643,6 +649,14 @@ mod tests {
                 1e-5,
                 &format!("{what} dw"),
             );
+            if let Some(bias) = &conv.bias {
+                close(
+                    &vals(bias.val().grad(&g_ours).unwrap()),
+                    &vals(bias.val().grad(&g_burn).unwrap()),
+                    1e-5,
+                    &format!("{what} dbias"),
+                );
+            }
         }
     }
 

@@ -24,6 +24,11 @@ pub struct TrainBench {
     pub step_min_ms: f64,
     pub step_p90_ms: f64,
     pub samples_per_s: f64,
+    /// Medians of the step's phases: forward with the loss, backward, clipping with the update
+    /// (the CPU runs eagerly, so each phase is done when its call returns).
+    pub forward_ms: f64,
+    pub backward_ms: f64,
+    pub optimizer_ms: f64,
     pub peak_rss_mb: f64,
     pub device: String,
 }
@@ -78,6 +83,7 @@ pub fn run(
         lr_backbone: 1e-5,
     };
     let mut times = Vec::with_capacity(steps + 1);
+    let mut phases = [(); 3].map(|_| Vec::with_capacity(steps + 1));
     for _ in 0..=steps {
         let input = random_input(config, cameras, batch_size, &ad);
         let t = Instant::now();
@@ -92,13 +98,25 @@ pub fn run(
             out.latent.as_ref(),
             config.kl_weight,
         );
+        let forward_end = t.elapsed();
         let mut grads = GradientsParams::from_grads(loss.loss.backward(), &model);
+        let backward_end = t.elapsed();
         let norm = global_grad_norm(&model, &mut grads);
         model = optim.step(lr, model, grads, clip_coefficient(norm, 10.0));
         // Wait for the device: the step is done when the weights are.
         let _ = model.action_head.weight.val().into_data();
-        times.push(t.elapsed().as_secs_f64() * 1e3);
+        let end = t.elapsed();
+        let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+        times.push(ms(end));
+        phases[0].push(ms(forward_end));
+        phases[1].push(ms(backward_end - forward_end));
+        phases[2].push(ms(end - backward_end));
     }
+    let [forward_ms, backward_ms, optimizer_ms] = phases.map(|mut v| {
+        v.remove(0);
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    });
     let first = times.remove(0);
     times.sort_by(f64::total_cmp);
     let q = |p: f64| times[((times.len() - 1) as f64 * p).round() as usize];
@@ -113,6 +131,9 @@ pub fn run(
         step_min_ms: q(0.0),
         step_p90_ms: q(0.9),
         samples_per_s: batch_size as f64 * 1e3 / median,
+        forward_ms,
+        backward_ms,
+        optimizer_ms,
         peak_rss_mb: act_model::peak_rss_mb(),
         device: format!("{device:?}"),
     })

@@ -135,13 +135,16 @@ fn main() -> Result<()> {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
                 println!(
-                    "{}: batch {}, {} threads: training step median {:.0} ms (min {:.0}, p90 {:.0}), first {:.0} ms, {:.1} samples/s, peak RSS {:.0} MB",
+                    "{}: batch {}, {} threads: training step median {:.0} ms (min {:.0}, p90 {:.0}; forward {:.0}, backward {:.0}, optimizer {:.0}), first {:.0} ms, {:.1} samples/s, peak RSS {:.0} MB",
                     r.config,
                     r.batch_size,
                     r.threads,
                     r.step_median_ms,
                     r.step_min_ms,
                     r.step_p90_ms,
+                    r.forward_ms,
+                    r.backward_ms,
+                    r.optimizer_ms,
                     r.first_step_ms,
                     r.samples_per_s,
                     r.peak_rss_mb
