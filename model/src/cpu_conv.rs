@@ -13,8 +13,13 @@
 //! - weight gradient: `dW[Cout, K] = dY[Cout, N] · col[K, N]^T`, accumulated over groups;
 //! - input gradient: `dcol[K, N] = W^T · dY`, scattered back by col2im, image by image.
 //!
-//! The gemm crate splits each call over the output tile, so every sum runs in a fixed order and
-//! a step gives the same bits on every run (exact resume depends on it).
+//! The 3x3 stride-1 convolutions on maps of at least 256 pixels take [`winograd`] (as at
+//! inference) for the forward and the input gradient instead: the input gradient of such a
+//! convolution is the same convolution with the kernel flipped and its channel axes swapped.
+//!
+//! The gemm crate splits each call over the output tile, and the Winograd passes split over
+//! tiles, so every sum runs in a fixed order and a step gives the same bits on every run (exact
+//! resume depends on it; a test holds it).
 //!
 //! Only square convolutions without groups or dilation come here (all of ResNet-18's and the
 //! 1x1 input projection); the rest, and every other device, keep burn's `conv2d`.
@@ -657,6 +662,38 @@ mod tests {
                     &format!("{what} dbias"),
                 );
             }
+        }
+    }
+
+    /// Exact resume needs a step to give the same bits every time: the same forward and
+    /// gradients twice, on two threads, through Winograd and through groups of images.
+    #[test]
+    fn repeats_give_the_same_bits() {
+        let device = Device::flex().autodiff();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        let run = |cin: usize, stride: usize, [b, h, w]: [usize; 3]| {
+            device.seed(3);
+            let conv = Conv2dConfig::new([cin, 32], [3, 3])
+                .with_stride([stride, stride])
+                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                .with_bias(false)
+                .init(&device);
+            let x =
+                Tensor::<4>::random([b, cin, h, w], burn::tensor::Distribution::Default, &device)
+                    .require_grad();
+            let y = pool.install(|| conv2d(&conv, x.clone()));
+            let g = pool.install(|| (y.clone() * y.clone()).sum().backward());
+            [
+                vals(y),
+                vals(x.grad(&g).unwrap()),
+                vals(conv.weight.val().grad(&g).unwrap()),
+            ]
+        };
+        for (cin, stride, shape) in [(16, 1, [3, 20, 21]), (8, 2, [3, 15, 17])] {
+            assert_eq!(run(cin, stride, shape), run(cin, stride, shape));
         }
     }
 

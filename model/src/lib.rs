@@ -8,6 +8,9 @@
 //! - [`transformer`]: DETR-style encoder/decoder layers (position into queries and keys only);
 //!   [`cpu_linear`]: their linear layers for inference on the CPU.
 //! - [`cvae`]: the CVAE encoder (training only).
+//! - For training on the CPU: [`cpu_conv`], the backbone's convolutions and their gradients
+//!   (im2col + gemm, Winograd for 3x3 stride 1) as a burn backend extension; [`dropout`], masks
+//!   drawn by a counter hash in parallel.
 //! - [`act::Act`]: the whole network; [`loss::act_loss`]: masked L1 + KL.
 //! - [`normalize`]: LeRobot's feature normalization, for training and the runtime alike.
 //! - [`weights`]: `model.safetensors` in LeRobot's names, both ways.
