@@ -2,6 +2,8 @@
 //! backward from the sum of layer4, at a batch of images (Flex, all cores):
 //!
 //!     cargo run -p act-model --example time_backbone_train -- 8 96 128
+//!
+//! PyTorch's counterpart: `tests/interop/time_torchvision_backbone.py 96 128 2 --train 8`.
 
 use std::time::Instant;
 
