@@ -112,10 +112,15 @@ fn as_f32(data: &mut TensorData) -> &mut [f32] {
 /// Elements per parallel task in the fused passes.
 const CHUNK: usize = 1 << 15;
 
+/// Sum of squares in f64, the chunks' partial sums added in order (rayon's own reduction splits
+/// adaptively, and a norm that changed in its last bits between runs could change a clipped
+/// step: exact resume needs the same bits).
 fn sum_sq(v: &[f32]) -> f64 {
-    v.par_chunks(CHUNK)
+    let parts: Vec<f64> = v
+        .par_chunks(CHUNK)
         .map(|c| c.iter().map(|&x| x as f64 * x as f64).sum::<f64>())
-        .sum()
+        .collect();
+    parts.iter().sum()
 }
 
 /// torch's `clip_grad_norm_` factor: `min(1, max_norm / (total_norm + 1e-6))`; 1 when disabled.
@@ -154,7 +159,7 @@ struct Factors {
 
 impl Factors {
     /// torch.optim.AdamW's single-tensor path for one element, in its order of operations
-    /// (the same as the tensor ops in `map_float`, so both give the same bits).
+    /// (the same as `update_tensors`, so both give the same bits).
     #[inline(always)]
     fn update(&self, p: &mut f32, g: f32, m: &mut f32, v: &mut f32) {
         let g = g * self.scale;
