@@ -229,20 +229,25 @@ pub fn plot_summary(r: &RolloutReport, out: &Path) -> Result<(), EvalError> {
         |e: &dyn std::fmt::Display| EvalError::Invalid(format!("{}: plot: {e}", out.display()));
     let root = BitMapBackend::new(out, (1000, 420)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
-    let (left, right) = root.split_horizontally(400);
     let mode = match r.ensemble {
         Some(c) => format!("temporal ensembling {c}"),
         None => format!("action queue, {} steps a chunk", r.n_action_steps),
     };
-    let mut c = ChartBuilder::on(&left)
-        .caption(
-            format!(
-                "{}: success {:.0}% ({mode})",
+    // The headline spans the figure: in the left panel's caption it was cut at both ends.
+    let root = root
+        .titled(
+            &format!(
+                "{}: success {:.0}% of {} episodes ({mode})",
                 r.task.name(),
-                r.success_rate * 100.0
+                r.success_rate * 100.0,
+                r.episodes.len()
             ),
-            ("sans-serif", 18),
+            ("sans-serif", 20),
         )
+        .map_err(|e| err(&e))?;
+    let (left, right) = root.split_horizontally(400);
+    let mut c = ChartBuilder::on(&left)
+        .caption("share of episodes per reward stage", ("sans-serif", 16))
         .margin(12)
         .x_label_area_size(30)
         .y_label_area_size(40)
@@ -265,7 +270,7 @@ pub fn plot_summary(r: &RolloutReport, out: &Path) -> Result<(), EvalError> {
     let mut c2 = ChartBuilder::on(&right)
         .caption(
             format!("max reward per episode (mean return {:.1})", r.mean_return),
-            ("sans-serif", 18),
+            ("sans-serif", 16),
         )
         .margin(12)
         .x_label_area_size(30)
@@ -288,4 +293,43 @@ pub fn plot_summary(r: &RolloutReport, out: &Path) -> Result<(), EvalError> {
     .map_err(|e| err(&e))?;
     root.present().map_err(|e| err(&e))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The summary figure is written at its size, headline included, for a report of 50
+    /// episodes (the plot is the thing tested; the rates are made up).
+    #[test]
+    fn summary_plot_is_written() {
+        let episodes: Vec<EpisodeResult> = (0..50)
+            .map(|i| EpisodeResult {
+                seed: 1000 + i,
+                max_reward: (i % 5) as f64,
+                ret: (i % 5) as f64 * 25.0,
+                success: i % 5 == 4,
+                steps: 400,
+            })
+            .collect();
+        let report = RolloutReport {
+            success_rate: 0.2,
+            stage_rates: [0.8, 0.6, 0.4, 0.2],
+            mean_return: 50.0,
+            episodes,
+            task: crate::sim::Task::TransferCube,
+            ensemble: None,
+            n_action_steps: 100,
+            policy_step_median_ms: 1.0,
+            videos: Vec::new(),
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("summary.png");
+        plot_summary(&report, &p).unwrap();
+        let png = std::fs::read(&p).unwrap();
+        // PNG signature, then the IHDR chunk's width and height.
+        assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+        let be = |b: &[u8]| u32::from_be_bytes([b[0], b[1], b[2], b[3]]);
+        assert_eq!((be(&png[16..20]), be(&png[20..24])), (1000, 420));
+    }
 }
