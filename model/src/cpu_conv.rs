@@ -674,17 +674,11 @@ mod tests {
             .num_threads(2)
             .build()
             .unwrap();
-        let run = |cin: usize, stride: usize, [b, h, w]: [usize; 3]| {
-            device.seed(3);
-            let conv = Conv2dConfig::new([cin, 32], [3, 3])
-                .with_stride([stride, stride])
-                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
-                .with_bias(false)
-                .init(&device);
-            let x =
-                Tensor::<4>::random([b, cin, h, w], burn::tensor::Distribution::Default, &device)
-                    .require_grad();
-            let y = pool.install(|| conv2d(&conv, x.clone()));
+        // The weights and the input are made once and shared by both runs: the backend's
+        // generator is global, and other tests draw from it in parallel.
+        let run = |conv: &Conv2d, x: &Tensor<4>| {
+            let x = x.clone().detach().require_grad();
+            let y = pool.install(|| conv2d(conv, x.clone()));
             let g = pool.install(|| (y.clone() * y.clone()).sum().backward());
             [
                 vals(y),
@@ -692,8 +686,15 @@ mod tests {
                 vals(conv.weight.val().grad(&g).unwrap()),
             ]
         };
-        for (cin, stride, shape) in [(16, 1, [3, 20, 21]), (8, 2, [3, 15, 17])] {
-            assert_eq!(run(cin, stride, shape), run(cin, stride, shape));
+        for (cin, stride, [b, h, w]) in [(16, 1, [3, 20, 21]), (8, 2, [3, 15, 17])] {
+            let conv = Conv2dConfig::new([cin, 32], [3, 3])
+                .with_stride([stride, stride])
+                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                .with_bias(false)
+                .init(&device);
+            let x =
+                Tensor::<4>::random([b, cin, h, w], burn::tensor::Distribution::Default, &device);
+            assert_eq!(run(&conv, &x), run(&conv, &x));
         }
     }
 

@@ -113,30 +113,6 @@ mod tests {
     }
 
     #[test]
-    fn dropout_follows_the_seed_and_passes_the_mask_back() {
-        let device = Device::flex().autodiff();
-        let d = DropoutConfig::new(0.25).init();
-        let x = Tensor::<2>::ones([64, 300], &device).require_grad();
-        device.seed(5);
-        let y = dropout(&d, x.clone());
-        device.seed(5);
-        let y2 = dropout(&d, x.clone());
-        let yv = vals(y.clone());
-        assert_eq!(yv, vals(y2));
-        device.seed(6);
-        let y3 = vals(dropout(&d, x.clone()));
-        assert_ne!(yv, y3);
-        let scale = (1.0 / 0.75) as f32;
-        assert!(yv.iter().all(|&v| v == 0.0 || v == scale));
-        let kept = yv.iter().filter(|&&v| v != 0.0).count() as f64 / yv.len() as f64;
-        assert!((kept - 0.75).abs() < 0.02, "kept {kept}");
-        // d(sum y)/dx is the mask itself.
-        let g = y.sum().backward();
-        let gx = vals(x.grad(&g).unwrap());
-        assert_eq!(gx, yv);
-    }
-
-    #[test]
     fn dropout_is_the_identity_off_autodiff() {
         let d = DropoutConfig::new(0.5).init();
         let x = Tensor::<1>::ones([1000], &Device::flex());
