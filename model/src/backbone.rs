@@ -2,12 +2,12 @@
 //! statistics used as they are, never updated; the affine parameters fixed; the convolutions
 //! still train.
 
-use crate::cpu_conv::conv2d;
+use crate::cpu_conv::{self, Epilogue, conv2d};
 use burn::module::{Module, Param};
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
-use burn::tensor::activation::relu;
+use burn::tensor::activation;
 use burn::tensor::{Device, Tensor};
 
 /// torchvision's `FrozenBatchNorm2d`: `y = (x - mean) / sqrt(var + eps) * weight + bias` with all
@@ -76,6 +76,32 @@ fn fold(conv: &mut Conv2d, bn: &mut FrozenBatchNorm2d) {
     bn.folded = true;
 }
 
+/// `relu?(bn(conv(x)) + residual?)`: as one op through [`cpu_conv::conv2d_bn`] where it takes the
+/// convolution (a bias-free one before a batch norm not yet folded), as burn's ops otherwise.
+fn conv_bn(
+    conv: &Conv2d,
+    bn: &FrozenBatchNorm2d,
+    x: Tensor<4>,
+    residual: Option<Tensor<4>>,
+    relu: bool,
+) -> Tensor<4> {
+    if let (false, None, Some(padding)) = (bn.folded, &conv.bias, cpu_conv::train_padding(conv, &x))
+    {
+        let (scale, shift) = bn.scale_shift();
+        let values = |t: Tensor<1>| t.into_data().convert::<f32>().try_into_vec::<f32>();
+        if let (Ok(scale), Ok(shift)) = (values(scale), values(shift)) {
+            let epilogue = Epilogue { scale, shift, relu };
+            return cpu_conv::conv2d_bn(conv, padding, x, residual, epilogue);
+        }
+    }
+    let y = bn.forward(conv2d(conv, x));
+    let y = match residual {
+        Some(r) => y + r,
+        None => y,
+    };
+    if relu { activation::relu(y) } else { y }
+}
+
 fn conv(cin: usize, cout: usize, k: usize, stride: usize, pad: usize, device: &Device) -> Conv2d {
     Conv2dConfig::new([cin, cout], [k, k])
         .with_stride([stride, stride])
@@ -117,12 +143,11 @@ impl BasicBlock {
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let identity = match &self.downsample {
-            Some(d) => d.bn.forward(conv2d(&d.conv, x.clone())),
+            Some(d) => conv_bn(&d.conv, &d.bn, x.clone(), None, false),
             None => x.clone(),
         };
-        let out = relu(self.bn1.forward(conv2d(&self.conv1, x)));
-        let out = self.bn2.forward(conv2d(&self.conv2, out));
-        relu(out + identity)
+        let out = conv_bn(&self.conv1, &self.bn1, x, None, true);
+        conv_bn(&self.conv2, &self.bn2, out, Some(identity), true)
     }
 }
 
@@ -183,7 +208,7 @@ impl ResNet18 {
 
     /// `[B, 3, H, W]` (ImageNet-normalized) to layer4's `[B, 512, H/32, W/32]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let x = relu(self.bn1.forward(conv2d(&self.conv1, x)));
+        let x = conv_bn(&self.conv1, &self.bn1, x, None, true);
         let mut x = self.maxpool.forward(x);
         for b in self
             .layer1
@@ -195,5 +220,98 @@ impl ResNet18 {
             x = b.forward(x);
         }
         x
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::TensorData;
+
+    fn vals<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().try_into_vec::<f32>().unwrap()
+    }
+
+    /// Bit equality, naming the first element that differs (not the whole tensor).
+    fn same(a: Vec<f32>, b: Vec<f32>, what: &str) {
+        assert_eq!(a.len(), b.len(), "{what}");
+        if let Some(i) = (0..a.len()).find(|&i| a[i].to_bits() != b[i].to_bits()) {
+            panic!("{what}[{i}]: {} vs {}", a[i], b[i]);
+        }
+    }
+
+    fn seq(n: usize, k: usize, lo: f32, span: f32) -> Vec<f32> {
+        (0..n)
+            .map(|i| lo + span * ((i * k % 997) as f32 / 997.0))
+            .collect()
+    }
+
+    /// The fused convolution, batch norm, residual and ReLU give the bits of burn's separate ops,
+    /// forward and every gradient (input, weight, residual), through im2col and Winograd, with a
+    /// negative batch-norm scale among the channels.
+    #[test]
+    fn fused_conv_bn_is_the_separate_ops_bit_for_bit() {
+        let device = Device::flex().autodiff();
+        // (cin, cout, kernel, stride, padding, [b, h, w], residual, relu)
+        for (cin, cout, k, s, p, [b, h, w], residual, relu) in [
+            (16, 32, 3, 1, 1, [2, 17, 19], false, true),
+            (16, 16, 3, 1, 1, [2, 17, 19], true, true),
+            (8, 8, 3, 1, 1, [3, 5, 6], true, true),
+            (8, 16, 3, 2, 1, [2, 11, 13], false, true),
+            (8, 16, 1, 2, 0, [2, 11, 13], false, false),
+            (3, 8, 7, 2, 3, [2, 19, 23], false, true),
+        ] {
+            let c = conv(cin, cout, k, s, p, &device);
+            let mut bn = FrozenBatchNorm2d::new(cout, &device);
+            let t = |v: Vec<f32>| buffer(Tensor::from_data(TensorData::new(v, [cout]), &device));
+            bn.weight = t(seq(cout, 31, -0.5, 2.0));
+            bn.bias = t(seq(cout, 17, -0.3, 0.6));
+            bn.running_mean = t(seq(cout, 7, -0.2, 0.4));
+            bn.running_var = t(seq(cout, 13, 0.5, 1.0));
+            let (oh, ow) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
+            let input = |shape: [usize; 4], salt: usize| {
+                let n = shape.iter().product();
+                Tensor::<4>::from_data(
+                    TensorData::new(seq(n, 7919 + salt, -1.0, 2.0), shape),
+                    &device,
+                )
+                .require_grad()
+            };
+            let (x1, x2) = (input([b, cin, h, w], 0), input([b, cin, h, w], 0));
+            let (r1, r2) = (input([b, cout, oh, ow], 3), input([b, cout, oh, ow], 3));
+            let fused = conv_bn(&c, &bn, x1.clone(), residual.then(|| r1.clone()), relu);
+            // The same convolution unfused: cpu_conv's, then burn's batch norm, add and ReLU.
+            let mut apart = bn.forward(conv2d(&c, x2.clone()));
+            if residual {
+                apart = apart + r2.clone();
+            }
+            if relu {
+                apart = activation::relu(apart);
+            }
+            let what = format!("{cin}->{cout} k{k} s{s} {b}x{h}x{w} residual {residual}");
+            same(
+                vals(fused.clone()),
+                vals(apart.clone()),
+                &format!("{what}: output"),
+            );
+            let m = b * cout * oh * ow;
+            let wts = Tensor::<4>::from_data(
+                TensorData::new(seq(m, 101, -3.0, 6.0), [b, cout, oh, ow]),
+                &device,
+            );
+            let g1 = (fused * wts.clone()).sum().backward();
+            let g2 = (apart * wts).sum().backward();
+            let grad = |t: &Tensor<4>, g| vals(t.grad(g).unwrap());
+            same(grad(&x1, &g1), grad(&x2, &g2), &format!("{what}: dx"));
+            let dw = |g| vals(c.weight.val().grad(g).unwrap());
+            same(dw(&g1), dw(&g2), &format!("{what}: dw"));
+            if residual {
+                same(
+                    grad(&r1, &g1),
+                    grad(&r2, &g2),
+                    &format!("{what}: dresidual"),
+                );
+            }
+        }
     }
 }

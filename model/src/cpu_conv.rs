@@ -17,6 +17,13 @@
 //! inference) for the forward and the input gradient instead: the input gradient of such a
 //! convolution is the same convolution with the kernel flipped and its channel axes swapped.
 //!
+//! The backbone's convolutions take [`conv2d_bn`]: the frozen batch norm after each, the block's
+//! residual and ReLU applied in one parallel pass over the output, and their backward steps in
+//! one pass over the gradient, with burn's order of operations, so the bits are those of the
+//! separate ops. That took the trunk (batch 8 at 96x128, `time_backbone_train`, three rounds
+//! beside the previous build) from 117-142 to 106-111 ms forward and 275-303 to 250-274 ms
+//! backward.
+//!
 //! The gemm crate splits each call over the output tile, and the Winograd passes split over
 //! tiles, so every sum runs in a fixed order and a step gives the same bits on every run (exact
 //! resume depends on it; a test holds it).
@@ -24,13 +31,14 @@
 //! Only square convolutions without groups or dilation come here (all of ResNet-18's and the
 //! 1x1 input projection); the rest, and every other device, keep burn's `conv2d`.
 
+use burn::backend::TensorMetadata;
 use burn::backend::autodiff::NodeId;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, NodeGuard, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
-use burn::backend::ops::{ConvOptions, ModuleOps};
+use burn::backend::ops::{ActivationOps, ConvOptions, FloatTensorOps, ModuleOps};
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Flex, backend_extension};
 use burn::nn::PaddingConfig2d;
@@ -48,20 +56,26 @@ const GROUP_COL_FLOATS: usize = 16 << 20;
 #[cfg(test)]
 const GROUP_COL_FLOATS: usize = 20_000;
 
-/// `conv.forward(x)` through [`TrainConv`] on the Flex device when the convolution is one it
-/// handles (a bias is added after it); burn's otherwise.
-pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+/// The padding [`TrainConv`] computes `conv` on `x` with, or `None` where burn's `conv2d` runs:
+/// square convolutions without groups or dilation, f32 on the Flex device.
+pub fn train_padding(conv: &Conv2d, x: &Tensor<4>) -> Option<usize> {
     let [kh, kw] = conv.kernel_size;
     let padding = match conv.padding {
         PaddingConfig2d::Explicit(ph, pw, ph2, pw2) if ph == pw && ph == ph2 && pw == pw2 => ph,
         PaddingConfig2d::Valid => 0,
-        _ => return conv.forward(x),
+        _ => return None,
     };
     let plain =
         conv.groups == 1 && conv.dilation == [1, 1] && kh == kw && conv.stride[0] == conv.stride[1];
-    if !plain || x.device().inner() != Device::flex() || x.dtype() != DType::F32 {
+    (plain && x.device().inner() == Device::flex() && x.dtype() == DType::F32).then_some(padding)
+}
+
+/// `conv.forward(x)` through [`TrainConv`] on the Flex device when the convolution is one it
+/// handles (a bias is added after it); burn's otherwise.
+pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let Some(padding) = train_padding(conv, &x) else {
         return conv.forward(x);
-    }
+    };
     let out = <burn::backend::Dispatch as TrainConv>::act_conv2d(
         x.into_dispatch(),
         conv.weight.val().into_dispatch(),
@@ -78,6 +92,39 @@ pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     }
 }
 
+/// What follows a backbone convolution, per output channel `c`:
+/// `relu?(y · scale[c] + shift[c] + residual?)` (a frozen batch norm, the block's residual, ReLU).
+#[derive(Debug, Clone)]
+pub struct Epilogue {
+    pub scale: Vec<f32>,
+    pub shift: Vec<f32>,
+    pub relu: bool,
+}
+
+/// `relu?(conv(x) · scale + shift + residual?)` as one op: `conv` bias-free, with the padding
+/// [`train_padding`] gave. The separate ops (burn's broadcast multiply and add, the residual add,
+/// ReLU, and their backward steps) were four passes over each feature map forward and three
+/// backward, each into a fresh buffer on one thread; here it is one pass each way, in the same
+/// order of operations, so the same bits (a test holds it).
+pub fn conv2d_bn(
+    conv: &Conv2d,
+    padding: usize,
+    x: Tensor<4>,
+    residual: Option<Tensor<4>>,
+    epilogue: Epilogue,
+) -> Tensor<4> {
+    type D = burn::backend::Dispatch;
+    let (x, weight) = (x.into_dispatch(), conv.weight.val().into_dispatch());
+    let stride = conv.stride[0];
+    Tensor::from_dispatch(match residual {
+        Some(r) => {
+            let r = r.into_dispatch();
+            <D as TrainConv>::act_conv2d_bn_residual(x, weight, r, epilogue, stride, padding)
+        }
+        None => <D as TrainConv>::act_conv2d_bn(x, weight, epilogue, stride, padding),
+    })
+}
+
 /// A square-kernel, bias-free, ungrouped 2-D convolution and its two gradients, NCHW.
 #[backend_extension(Flex, Autodiff)]
 pub trait TrainConv: Backend {
@@ -87,6 +134,32 @@ pub trait TrainConv: Backend {
         weight: FloatTensor<Self>,
         stride: usize,
         padding: usize,
+    ) -> FloatTensor<Self>;
+    /// `relu?(act_conv2d(x, weight) · scale + shift)`, per output channel.
+    fn act_conv2d_bn(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        epilogue: Epilogue,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self>;
+    /// `relu?(act_conv2d(x, weight) · scale + shift + residual)`, per output channel.
+    fn act_conv2d_bn_residual(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        residual: FloatTensor<Self>,
+        epilogue: Epilogue,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self>;
+    /// The gradient reaching the convolution of [`TrainConv::act_conv2d_bn`] from the epilogue's
+    /// `grad` when it has no ReLU: `grad · scale` per channel.
+    fn act_bn_backward(grad: FloatTensor<Self>, scale: Vec<f32>) -> FloatTensor<Self>;
+    /// The same through ReLU: `grad` masked where the op's `output` is 0, times `scale`.
+    fn act_relu_bn_backward(
+        grad: FloatTensor<Self>,
+        output: FloatTensor<Self>,
+        scale: Vec<f32>,
     ) -> FloatTensor<Self>;
     /// The gradient with respect to `x` (only its shape is read) from the output's `grad`.
     fn act_conv2d_x_backward(
@@ -110,29 +183,118 @@ fn options(stride: usize, padding: usize) -> ConvOptions<2> {
     ConvOptions::new([stride, stride], [padding, padding], [1, 1], 1)
 }
 
+/// The forward convolution, NCHW values.
+fn conv_forward(g: &Geometry, x: &FlexTensor, weight: &FlexTensor) -> Vec<f32> {
+    let (x, w) = (f32s(x), f32s(weight));
+    if g.winograd() {
+        return winograd_nchw(&x, &w, g.batch, g.cin, g.cout, g.h, g.w);
+    }
+    let mut y = vec![0f32; g.batch * g.cout * g.pixels()];
+    for images in g.groups() {
+        let n = images.len() * g.pixels();
+        let col = g.im2col(&x, images.clone());
+        let mut y_cn = vec![0f32; g.cout * n];
+        // Y[Cout, N] = W[Cout, K] · col[K, N]
+        gemm(
+            [g.cout, n, g.k()],
+            (&mut y_cn, n, false),
+            (&w, 1, g.k()),
+            (&col, 1, n),
+        );
+        g.scatter_images(&y_cn, &mut y, images);
+    }
+    y
+}
+
+/// The convolution and its [`Epilogue`] in one pass over the output.
+fn conv_bn_forward(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    residual: Option<&FlexTensor>,
+    epilogue: &Epilogue,
+    stride: usize,
+    padding: usize,
+) -> FlexTensor {
+    let g = Geometry::new(x, weight, stride, padding);
+    let mut y = conv_forward(&g, x, weight);
+    let residual = residual.map(f32s);
+    let Epilogue { scale, shift, relu } = epilogue;
+    let p = g.pixels();
+    y.par_chunks_mut(p).enumerate().for_each(|(plane, out)| {
+        let c = plane % g.cout;
+        let (s, t) = (scale[c], shift[c]);
+        let r = residual.as_ref().map(|r| &r[plane * p..][..p]);
+        // burn's order: `y * scale`, `+ shift`, `+ residual`, then burn-flex's ReLU (NaN
+        // passes).
+        for (i, v) in out.iter_mut().enumerate() {
+            let mut a = *v * s + t;
+            if let Some(r) = r {
+                a += r[i];
+            }
+            *v = if *relu && !(a.is_nan() || a > 0.0) {
+                0.0
+            } else {
+                a
+            };
+        }
+    });
+    tensor(y, [g.batch, g.cout, g.out_h, g.out_w])
+}
+
+/// `grad` masked by ReLU where `output` is given (burn-flex's `relu_backward`: kept where the
+/// output is > 0 or NaN), then times the batch norm's `scale` per channel, in one pass.
+fn bn_backward(grad: &FlexTensor, output: Option<&FlexTensor>, scale: &[f32]) -> FlexTensor {
+    let shape = grad.layout().shape().to_vec();
+    let (cout, p) = (shape[1], shape[2..].iter().product::<usize>());
+    let mut g = f32s(grad).into_owned();
+    let output = output.map(f32s);
+    g.par_chunks_mut(p).enumerate().for_each(|(plane, gp)| {
+        let s = scale[plane % cout];
+        let out = output.as_ref().map(|o| &o[plane * p..][..p]);
+        for (i, v) in gp.iter_mut().enumerate() {
+            let kept = out.is_none_or(|o| o[i].is_nan() || o[i] > 0.0);
+            *v = if kept { *v } else { 0.0 } * s;
+        }
+    });
+    tensor(g, [shape[0], shape[1], shape[2], shape[3]])
+}
+
 impl TrainConv for Flex {
     fn act_conv2d(x: FlexTensor, weight: FlexTensor, stride: usize, padding: usize) -> FlexTensor {
         let g = Geometry::new(&x, &weight, stride, padding);
-        let (x, w) = (f32s(&x), f32s(&weight));
-        if g.winograd() {
-            let y = winograd_nchw(&x, &w, g.batch, g.cin, g.cout, g.h, g.w);
-            return tensor(y, [g.batch, g.cout, g.out_h, g.out_w]);
-        }
-        let mut y = vec![0f32; g.batch * g.cout * g.pixels()];
-        for images in g.groups() {
-            let n = images.len() * g.pixels();
-            let col = g.im2col(&x, images.clone());
-            let mut y_cn = vec![0f32; g.cout * n];
-            // Y[Cout, N] = W[Cout, K] · col[K, N]
-            gemm(
-                [g.cout, n, g.k()],
-                (&mut y_cn, n, false),
-                (&w, 1, g.k()),
-                (&col, 1, n),
-            );
-            g.scatter_images(&y_cn, &mut y, images);
-        }
-        tensor(y, [g.batch, g.cout, g.out_h, g.out_w])
+        tensor(
+            conv_forward(&g, &x, &weight),
+            [g.batch, g.cout, g.out_h, g.out_w],
+        )
+    }
+
+    fn act_conv2d_bn(
+        x: FlexTensor,
+        weight: FlexTensor,
+        epilogue: Epilogue,
+        stride: usize,
+        padding: usize,
+    ) -> FlexTensor {
+        conv_bn_forward(&x, &weight, None, &epilogue, stride, padding)
+    }
+
+    fn act_conv2d_bn_residual(
+        x: FlexTensor,
+        weight: FlexTensor,
+        residual: FlexTensor,
+        epilogue: Epilogue,
+        stride: usize,
+        padding: usize,
+    ) -> FlexTensor {
+        conv_bn_forward(&x, &weight, Some(&residual), &epilogue, stride, padding)
+    }
+
+    fn act_bn_backward(grad: FlexTensor, scale: Vec<f32>) -> FlexTensor {
+        bn_backward(&grad, None, &scale)
+    }
+
+    fn act_relu_bn_backward(grad: FlexTensor, output: FlexTensor, scale: Vec<f32>) -> FlexTensor {
+        bn_backward(&grad, Some(&output), &scale)
     }
 
     fn act_conv2d_x_backward(
@@ -217,23 +379,9 @@ impl<B: Backend + TrainConv, C: CheckpointStrategy> TrainConv for Autodiff<B, C>
                 let [node_x, node_weight] = ops.parents;
                 let grad = grads.consume::<B>(&ops.node);
                 let (x_state, weight_state, stride, padding) = ops.state;
-                let x = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(x_state);
-                let weight =
-                    checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(weight_state);
-                if let Some(node) = node_x {
-                    let dx = B::act_conv2d_x_backward(
-                        x.clone(),
-                        weight.clone(),
-                        grad.clone(),
-                        stride,
-                        padding,
-                    );
-                    grads.register::<B>(node.id, dx);
-                }
-                if let Some(node) = node_weight {
-                    let dw = B::act_conv2d_weight_backward(x, weight, grad, stride, padding);
-                    grads.register::<B>(node.id, dw);
-                }
+                let ids = [node_x, node_weight].map(|p| p.map(|n| n.id));
+                let conv = [(ids[0], x_state), (ids[1], weight_state)];
+                conv_grads::<B>(conv, grad, stride, padding, grads, checkpointer);
             }
         }
 
@@ -259,7 +407,46 @@ impl<B: Backend + TrainConv, C: CheckpointStrategy> TrainConv for Autodiff<B, C>
         }
     }
 
+    fn act_conv2d_bn(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        epilogue: Epilogue,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self> {
+        let nodes = [x.node(), weight.node()];
+        track_conv_bn::<B, C, 2>(nodes, [x, weight], None, epilogue, stride, padding)
+    }
+
+    fn act_conv2d_bn_residual(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        residual: FloatTensor<Self>,
+        epilogue: Epilogue,
+        stride: usize,
+        padding: usize,
+    ) -> FloatTensor<Self> {
+        let nodes = [x.node(), weight.node(), residual.node()];
+        let r = Some(residual.into_primitive());
+        track_conv_bn::<B, C, 3>(nodes, [x, weight], r, epilogue, stride, padding)
+    }
+
     // Second derivatives are not needed by training; burn's ops give them if they ever are.
+    fn act_bn_backward(grad: FloatTensor<Self>, scale: Vec<f32>) -> FloatTensor<Self> {
+        let c = scale.len();
+        let scale = Self::float_from_data(TensorData::new(scale, [1, c, 1, 1]), &grad.device());
+        Self::float_mul(grad, scale)
+    }
+
+    fn act_relu_bn_backward(
+        grad: FloatTensor<Self>,
+        output: FloatTensor<Self>,
+        scale: Vec<f32>,
+    ) -> FloatTensor<Self> {
+        let grad = <Self as ActivationOps<Self>>::relu_backward(output, grad);
+        Self::act_bn_backward(grad, scale)
+    }
+
     fn act_conv2d_x_backward(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
@@ -278,6 +465,104 @@ impl<B: Backend + TrainConv, C: CheckpointStrategy> TrainConv for Autodiff<B, C>
         padding: usize,
     ) -> FloatTensor<Self> {
         <Self as ModuleOps<Self>>::conv2d_weight_backward(x, weight, grad, options(stride, padding))
+    }
+}
+
+/// The epilogue's backward step, then the convolution's. Parents: `x`, `weight`, and the residual
+/// when there is one (`N = 3`).
+#[derive(Debug)]
+struct ConvBnBackward<const N: usize>;
+
+impl<B: Backend + TrainConv, const N: usize> Backward<B, N> for ConvBnBackward<N> {
+    /// `x`, `weight`, the op's output when it ends in ReLU, the scale, stride, padding.
+    type State = (
+        NodeId,
+        NodeId,
+        Option<B::FloatTensorPrimitive>,
+        Vec<f32>,
+        usize,
+        usize,
+    );
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, N>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
+        let grad = grads.consume::<B>(&ops.node);
+        let (x_state, weight_state, output, scale, stride, padding) = ops.state;
+        let ids = ops.parents.map(|p| p.map(|n| n.id));
+        // The residual's gradient is ReLU's masked one; the convolution's is that times the
+        // scale (one pass when nothing else needs the masked gradient).
+        let grad = match (ids.get(2).copied().flatten(), output) {
+            (Some(residual), output) => {
+                let masked = match output {
+                    Some(out) => B::relu_backward(out, grad),
+                    None => grad,
+                };
+                grads.register::<B>(residual, masked.clone());
+                B::act_bn_backward(masked, scale)
+            }
+            (None, Some(out)) => B::act_relu_bn_backward(grad, out, scale),
+            (None, None) => B::act_bn_backward(grad, scale),
+        };
+        let conv = [(ids[0], x_state), (ids[1], weight_state)];
+        conv_grads::<B>(conv, grad, stride, padding, grads, checkpointer);
+    }
+}
+
+/// [`TrainConv::act_conv2d_bn`] (with the residual when given) on the autodiff graph.
+fn track_conv_bn<B: Backend + TrainConv, C: CheckpointStrategy, const N: usize>(
+    nodes: [NodeGuard; N],
+    [x, weight]: [FloatTensor<Autodiff<B, C>>; 2],
+    residual: Option<B::FloatTensorPrimitive>,
+    epilogue: Epilogue,
+    stride: usize,
+    padding: usize,
+) -> FloatTensor<Autodiff<B, C>> {
+    let relu = epilogue.relu;
+    let scale = epilogue.scale.clone();
+    let forward = |x: B::FloatTensorPrimitive, weight: B::FloatTensorPrimitive| match residual {
+        Some(r) => B::act_conv2d_bn_residual(x, weight, r, epilogue, stride, padding),
+        None => B::act_conv2d_bn(x, weight, epilogue, stride, padding),
+    };
+    match ConvBnBackward::<N>
+        .prepare::<C>(nodes)
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(mut prep) => {
+            let x_state = prep.checkpoint(&x);
+            let weight_state = prep.checkpoint(&weight);
+            let out = forward(x.into_primitive(), weight.into_primitive());
+            let kept = relu.then(|| out.clone());
+            prep.finish((x_state, weight_state, kept, scale, stride, padding), out)
+        }
+        OpsKind::UnTracked(prep) => {
+            prep.finish(forward(x.into_primitive(), weight.into_primitive()))
+        }
+    }
+}
+
+/// Registers the convolution's input and weight gradients for the parents that track one.
+fn conv_grads<B: Backend + TrainConv>(
+    [(node_x, x_state), (node_weight, weight_state)]: [(Option<NodeId>, NodeId); 2],
+    grad: B::FloatTensorPrimitive,
+    stride: usize,
+    padding: usize,
+    grads: &mut Gradients,
+    checkpointer: &mut Checkpointer,
+) {
+    let x = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(x_state);
+    let weight = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(weight_state);
+    if let Some(node) = node_x {
+        let dx = B::act_conv2d_x_backward(x.clone(), weight.clone(), grad.clone(), stride, padding);
+        grads.register::<B>(node, dx);
+    }
+    if let Some(node) = node_weight {
+        let dw = B::act_conv2d_weight_backward(x, weight, grad, stride, padding);
+        grads.register::<B>(node, dw);
     }
 }
 
