@@ -78,3 +78,17 @@ pub fn device(name: &str) -> Result<burn::tensor::Device, ModelError> {
         ))),
     }
 }
+
+/// Runs `f` on a worker thread of rayon's pool (the global one, or the current one), the caller
+/// waiting once for the whole of it.
+///
+/// Called from outside the pool, every parallel op (burn-flex's, the gemm crate's, ours) is
+/// injected into the pool and its caller parked on a latch until a worker has finished it: a
+/// sleep and a wake-up per op, hundreds per training step. From a worker the op's jobs go on that
+/// worker's own queue and it works on them itself.
+pub fn on_rayon_worker<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() {
+        return f();
+    }
+    rayon::join(f, || ()).0
+}

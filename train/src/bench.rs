@@ -70,6 +70,18 @@ pub fn run(
     steps: usize,
     device: &Device,
 ) -> Result<TrainBench, TrainError> {
+    // As in training: the step's parallel ops start from a pool worker.
+    act_model::on_rayon_worker(|| run_on_worker(config, cameras, name, batch_size, steps, device))
+}
+
+fn run_on_worker(
+    config: &ActConfig,
+    cameras: &[(String, [usize; 3])],
+    name: &str,
+    batch_size: usize,
+    steps: usize,
+    device: &Device,
+) -> Result<TrainBench, TrainError> {
     let ad = device.clone().autodiff();
     ad.seed(0);
     let mut model = Act::new(config, &ad)?;

@@ -126,13 +126,18 @@ struct Run {
 /// Trains as `cfg` says (or continues the checkpoint in `opts.resume`, whose own configuration
 /// `cfg` must be).
 pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> Result<Outcome, TrainError> {
-    let t = &cfg.training;
     if cfg.device.threads > 0 {
         // Flex runs on rayon's global pool; this only fails when the pool already exists.
         let _ = rayon::ThreadPoolBuilder::new()
             .num_threads(cfg.device.threads)
             .build_global();
     }
+    // The step's hundreds of parallel ops start from a pool worker, not from this thread.
+    act_model::on_rayon_worker(|| train_on_worker(cfg, opts))
+}
+
+fn train_on_worker(cfg: &TrainConfig, opts: &RunOptions) -> Result<Outcome, TrainError> {
+    let t = &cfg.training;
     let run_dir = cfg.output.dir.clone();
     let ckpt_root = run_dir.join("checkpoints");
     let resume = opts
