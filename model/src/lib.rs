@@ -92,3 +92,24 @@ pub fn on_rayon_worker<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     }
     rayon::join(f, || ()).0
 }
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn on_rayon_worker_runs_on_a_pool_thread_and_returns() {
+        assert_eq!(rayon::current_thread_index(), None);
+        let (index, sum) = super::on_rayon_worker(|| {
+            use rayon::prelude::*;
+            let sum: u64 = (0..1000u64).into_par_iter().sum();
+            (rayon::current_thread_index(), sum)
+        });
+        assert!(index.is_some());
+        assert_eq!(sum, 499_500);
+        // Already on a worker: runs in place.
+        let nested = super::on_rayon_worker(|| {
+            let outer = rayon::current_thread_index();
+            (outer, super::on_rayon_worker(rayon::current_thread_index))
+        });
+        assert_eq!(nested.0, nested.1);
+    }
+}
