@@ -56,6 +56,62 @@ const GROUP_COL_FLOATS: usize = 16 << 20;
 #[cfg(test)]
 const GROUP_COL_FLOATS: usize = 20_000;
 
+/// Scratch buffers (im2col matrices, gathered gradients, gemm outputs) kept between calls, so
+/// that a step reuses their pages: a fresh buffer of this size comes from mmap, and its page
+/// faults and the kernel's zeroing cost about as much as filling it (the stem's 14.5 MB im2col at
+/// batch 8, 96x128). At most [`SCRATCH_KEEP`] are kept.
+static SCRATCH: std::sync::Mutex<Vec<Vec<f32>>> = std::sync::Mutex::new(Vec::new());
+const SCRATCH_KEEP: usize = 6;
+
+/// A scratch buffer of `len` floats whose values are unspecified (the previous user's):
+/// every caller writes all of it before reading.
+struct Scratch(Vec<f32>);
+
+impl Scratch {
+    fn take(len: usize) -> Self {
+        let mut pool = SCRATCH.lock().unwrap_or_else(|e| e.into_inner());
+        // The smallest kept buffer that holds `len`, else the largest (grown).
+        let pick = (0..pool.len())
+            .filter(|&i| pool[i].capacity() >= len)
+            .min_by_key(|&i| pool[i].capacity())
+            .or_else(|| (0..pool.len()).max_by_key(|&i| pool[i].capacity()));
+        let mut v = pick.map(|i| pool.swap_remove(i)).unwrap_or_default();
+        drop(pool);
+        if v.len() >= len {
+            v.truncate(len);
+        } else {
+            v.resize(len, 0.0);
+        }
+        Self(v)
+    }
+}
+
+impl std::ops::Deref for Scratch {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for Scratch {
+    fn deref_mut(&mut self) -> &mut [f32] {
+        &mut self.0
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let mut pool = SCRATCH.lock().unwrap_or_else(|e| e.into_inner());
+        pool.push(std::mem::take(&mut self.0));
+        if pool.len() > SCRATCH_KEEP {
+            // Drop the smallest.
+            if let Some(i) = (0..pool.len()).min_by_key(|&i| pool[i].capacity()) {
+                pool.swap_remove(i);
+            }
+        }
+    }
+}
+
 /// The padding [`TrainConv`] computes `conv` on `x` with, or `None` where burn's `conv2d` runs:
 /// square convolutions without groups or dilation, f32 on the Flex device.
 pub fn train_padding(conv: &Conv2d, x: &Tensor<4>) -> Option<usize> {
@@ -193,7 +249,7 @@ fn conv_forward(g: &Geometry, x: &FlexTensor, weight: &FlexTensor) -> Vec<f32> {
     for images in g.groups() {
         let n = images.len() * g.pixels();
         let col = g.im2col(&x, images.clone());
-        let mut y_cn = vec![0f32; g.cout * n];
+        let mut y_cn = Scratch::take(g.cout * n);
         // Y[Cout, N] = W[Cout, K] · col[K, N]
         gemm(
             [g.cout, n, g.k()],
@@ -317,7 +373,7 @@ impl TrainConv for Flex {
         for images in g.groups() {
             let n = images.len() * g.pixels();
             let dy_cn = g.gather_images(&dy, images.clone());
-            let mut dcol = vec![0f32; g.k() * n];
+            let mut dcol = Scratch::take(g.k() * n);
             // dcol[K, N] = W^T[K, Cout] · dY[Cout, N]
             gemm(
                 [g.k(), n, g.cout],
@@ -339,19 +395,24 @@ impl TrainConv for Flex {
     ) -> FlexTensor {
         let g = Geometry::new(&x, &weight, stride, padding);
         let (x, dy) = (f32s(&x), f32s(&grad));
-        let mut dw = vec![0f32; g.cout * g.k()];
+        // The transpose, dW^T[K, Cout], is what the gemm computes: with the long reduction over
+        // pixels, the gemm crate runs it 1.6-3.4x faster than dW[Cout, K] = dY · col^T at the
+        // trunk's early layers (layer1 at batch 8, 96x128: 9.5 ms to 2.9).
+        let mut dw_t = vec![0f32; g.k() * g.cout];
         for (i, images) in g.groups().enumerate() {
             let n = images.len() * g.pixels();
             let col = g.im2col(&x, images.clone());
             let dy_cn = g.gather_images(&dy, images);
-            // dW[Cout, K] (+)= dY[Cout, N] · col^T[N, K]
+            // dW^T[K, Cout] (+)= col[K, N] · dY^T[N, Cout]
             gemm(
-                [g.cout, g.k(), n],
-                (&mut dw, g.k(), i > 0),
-                (&dy_cn, 1, n),
-                (&col, n, 1),
+                [g.k(), g.cout, n],
+                (&mut dw_t, g.cout, i > 0),
+                (&col, 1, n),
+                (&dy_cn, n, 1),
             );
         }
+        let mut dw = vec![0f32; g.cout * g.k()];
+        transpose(&dw_t, g.k(), g.cout, &mut dw);
         tensor(dw, [g.cout, g.cin, g.kernel, g.kernel])
     }
 }
@@ -767,23 +828,71 @@ impl Geometry {
     }
 
     /// `col[K, N]`: row `(ci, ky, kx)`, column `(image - first) · P + oy · Wo + ox`.
-    fn im2col(&self, x: &[f32], images: std::ops::Range<usize>) -> Vec<f32> {
+    ///
+    /// With a stride `s > 1` and a kernel wider than one tap, the input rows are first split into
+    /// `s` phases (columns `j·s + r` for phase `r`), so that every run of a col row is one
+    /// contiguous copy: the strided gather had made the stem's im2col (147 rows of 7x7/2 taps)
+    /// cost as much as its gemm. A 1x1 kernel reads each input once, so it gathers directly.
+    fn im2col(&self, x: &[f32], images: std::ops::Range<usize>) -> Scratch {
         let (p, kk, s) = (self.pixels(), self.kernel * self.kernel, self.stride);
         let n = images.len() * p;
-        let mut col = vec![0f32; self.k() * n];
+        let hw = self.h * self.w;
+        let first = images.start;
+        // Phase-split planes: `[image][ci][phase][iy][j]`, row width `wp = ceil(w / s)`.
+        let split = s > 1 && self.kernel > 1;
+        let (s, wp) = if split {
+            (s, self.w.div_ceil(s))
+        } else {
+            (1, self.w)
+        };
+        let phased: std::borrow::Cow<'_, [f32]> = if !split {
+            std::borrow::Cow::Borrowed(&x[first * self.cin * hw..images.end * self.cin * hw])
+        } else {
+            let plane = s * self.h * wp;
+            let mut out = vec![0f32; images.len() * self.cin * plane];
+            out.par_chunks_mut(plane).enumerate().for_each(|(i, dst)| {
+                let src = &x[(first * self.cin + i) * hw..][..hw];
+                for (iy, row) in src.chunks_exact(self.w).enumerate() {
+                    for r in 0..s {
+                        let d = &mut dst[(r * self.h + iy) * wp..][..wp];
+                        for (dv, v) in d.iter_mut().zip(row.iter().skip(r).step_by(s)) {
+                            *dv = *v;
+                        }
+                    }
+                }
+            });
+            std::borrow::Cow::Owned(out)
+        };
+        let (plane_len, row_len) = (s * self.h * wp, wp);
+        let stride = self.stride;
+        let mut col = Scratch::take(self.k() * n);
         col.par_chunks_mut(n).enumerate().for_each(|(r, row)| {
             let (ci, ky, kx) = (r / kk, r % kk / self.kernel, r % self.kernel);
             let (oys, iy0) = self.valid(ky, self.h, self.out_h);
             let (oxs, ix0) = self.valid(kx, self.w, self.out_w);
-            for (j, b) in images.clone().enumerate() {
-                let plane = &x[(b * self.cin + ci) * self.h * self.w..][..self.h * self.w];
+            // Input column `ix0 + t·stride` is phase `ix0 % s`, index `ix0 / s + t` in it (with
+            // `s = 1`, the plane itself, read every `stride`-th column).
+            let (phase, j0) = (ix0 % s, ix0 / s);
+            let step = stride / s;
+            for j in 0..images.len() {
+                let plane = &phased[(j * self.cin + ci) * plane_len..][..plane_len];
+                // The taps that fall on the padding: zeros (the buffer is reused).
+                for (oy, out) in row[j * p..][..p].chunks_exact_mut(self.out_w).enumerate() {
+                    if oys.contains(&oy) {
+                        out[..oxs.start].fill(0.0);
+                        out[oxs.end..].fill(0.0);
+                    } else {
+                        out.fill(0.0);
+                    }
+                }
                 for (t, oy) in oys.clone().enumerate() {
-                    let src = &plane[(iy0 + t * s) * self.w + ix0..];
+                    let iy = iy0 + t * stride;
+                    let src = &plane[(phase * self.h + iy) * row_len + j0..];
                     let dst = &mut row[j * p + oy * self.out_w..][oxs.clone()];
-                    if s == 1 {
+                    if step == 1 {
                         dst.copy_from_slice(&src[..dst.len()]);
                     } else {
-                        for (d, v) in dst.iter_mut().zip(src.iter().step_by(s)) {
+                        for (d, v) in dst.iter_mut().zip(src.iter().step_by(step)) {
                             *d = *v;
                         }
                     }
@@ -843,9 +952,9 @@ impl Geometry {
     }
 
     /// `dy_cn[co, (b - first) · P ..] = dy[b, co, :]`.
-    fn gather_images(&self, dy: &[f32], images: std::ops::Range<usize>) -> Vec<f32> {
+    fn gather_images(&self, dy: &[f32], images: std::ops::Range<usize>) -> Scratch {
         let (p, n) = (self.pixels(), images.len() * self.pixels());
-        let mut out = vec![0f32; self.cout * n];
+        let mut out = Scratch::take(self.cout * n);
         out.par_chunks_mut(n).enumerate().for_each(|(co, row)| {
             for (j, b) in images.clone().enumerate() {
                 row[j * p..][..p].copy_from_slice(&dy[(b * self.cout + co) * p..][..p]);
@@ -1002,5 +1111,60 @@ mod tests {
         assert_eq!(groups.first().unwrap().start, 0);
         assert_eq!(groups.last().unwrap().end, 7);
         assert!(groups.windows(2).all(|w| w[0].end == w[1].start));
+    }
+
+    /// im2col against its definition, for every stride and kernel of ResNet-18 on odd sizes,
+    /// from scratch buffers full of NaN: the taps on the padding must be written as zeros, not
+    /// left as the previous user's values.
+    #[test]
+    fn im2col_writes_every_element_of_a_reused_buffer() {
+        for (kernel, stride, padding, h, w) in [
+            (7, 2, 3, 19, 23),
+            (3, 1, 1, 9, 11),
+            (3, 2, 1, 10, 13),
+            (1, 2, 0, 9, 8),
+            (1, 1, 0, 5, 6),
+        ] {
+            let out = |len: usize| (len + 2 * padding - kernel) / stride + 1;
+            let (batch, cin) = (3, 2);
+            let g = Geometry {
+                batch,
+                cin,
+                h,
+                w,
+                cout: 4,
+                kernel,
+                stride,
+                padding,
+                out_h: out(h),
+                out_w: out(w),
+            };
+            let x: Vec<f32> = (0..batch * cin * h * w).map(|i| i as f32 + 1.0).collect();
+            let n = 2 * g.pixels();
+            {
+                let mut poisoned = Scratch::take(g.k() * n);
+                poisoned.fill(f32::NAN);
+            }
+            let col = g.im2col(&x, 1..3);
+            for (r, row) in col.chunks_exact(n).enumerate() {
+                let (ci, ky, kx) = (r / (kernel * kernel), r / kernel % kernel, r % kernel);
+                for (c, v) in row.iter().enumerate() {
+                    let (b, oy, ox) = (1 + c / g.pixels(), c % g.pixels() / g.out_w, c % g.out_w);
+                    let (iy, ix) = (oy * stride + ky, ox * stride + kx);
+                    let inside = (padding..h + padding).contains(&iy)
+                        && (padding..w + padding).contains(&ix);
+                    let want = if inside {
+                        x[((b * cin + ci) * h + iy - padding) * w + ix - padding]
+                    } else {
+                        0.0
+                    };
+                    assert_eq!(
+                        v.to_bits(),
+                        want.to_bits(),
+                        "k{kernel} s{stride} row {r} col {c}"
+                    );
+                }
+            }
+        }
     }
 }
