@@ -20,6 +20,22 @@ fn main() {
         *args.get(1).unwrap_or(&96),
         *args.get(2).unwrap_or(&128),
     );
+    // On a rayon worker, as act-train runs its steps (act_model::on_rayon_worker).
+    let (fwd, bwd) = act_model::on_rayon_worker(|| steps(b, h, w));
+    let med = |mut v: Vec<f64>| {
+        v.remove(0);
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    println!(
+        "trunk {b}x3x{h}x{w}: forward {:.1} ms, backward {:.1} ms (medians of 5)",
+        med(fwd),
+        med(bwd)
+    );
+}
+
+/// Six forward and backward passes; their times in ms.
+fn steps(b: usize, h: usize, w: usize) -> (Vec<f64>, Vec<f64>) {
     let device = Device::flex().autodiff();
     let net = ResNet18::new(&device);
     let x: Tensor<4> = Tensor::ones([b, 3, h, w], &device);
@@ -35,14 +51,5 @@ fn main() {
         drop(g);
         bwd.push(s.elapsed().as_secs_f64() * 1e3);
     }
-    let med = |mut v: Vec<f64>| {
-        v.remove(0);
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
-    println!(
-        "trunk {b}x3x{h}x{w}: forward {:.1} ms, backward {:.1} ms (medians of 5)",
-        med(fwd),
-        med(bwd)
-    );
+    (fwd, bwd)
 }

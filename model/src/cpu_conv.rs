@@ -256,6 +256,7 @@ fn conv_forward(g: &Geometry, x: &FlexTensor, weight: &FlexTensor) -> Vec<f32> {
             (&mut y_cn, n, false),
             (&w, 1, g.k()),
             (&col, 1, n),
+            true,
         );
         g.scatter_images(&y_cn, &mut y, images);
     }
@@ -380,6 +381,7 @@ impl TrainConv for Flex {
                 (&mut dcol, n, false),
                 (&w, g.k(), 1),
                 (&dy_cn, 1, n),
+                true,
             );
             g.col2im(&dcol, &mut dx, images);
         }
@@ -395,24 +397,35 @@ impl TrainConv for Flex {
     ) -> FlexTensor {
         let g = Geometry::new(&x, &weight, stride, padding);
         let (x, dy) = (f32s(&x), f32s(&grad));
-        // The transpose, dW^T[K, Cout], is what the gemm computes: with the long reduction over
-        // pixels, the gemm crate runs it 1.6-3.4x faster than dW[Cout, K] = dY · col^T at the
-        // trunk's early layers (layer1 at batch 8, 96x128: 9.5 ms to 2.9).
-        let mut dw_t = vec![0f32; g.k() * g.cout];
+        // With few output channels (64 or 128: the stem, layer1, layer2) the gemm computes the
+        // transpose, dW^T[K, Cout] = col · dY^T, its pixel axis split across the threads
+        // ([`weight_grad_t`]): the gemm crate runs dW[Cout, K] = dY · col^T there 1.6-3.4x
+        // slower (layer1 at batch 8, 96x128: 9.5 ms against 2.9), and splits neither over the
+        // pixels. With 256 and 512 both orientations run alike and the transpose back would
+        // cost more than it saves.
+        let transposed = g.cout <= 128;
+        let mut dw = vec![0f32; g.cout * g.k()];
+        let mut dw_t = Scratch::take(if transposed { g.k() * g.cout } else { 0 });
         for (i, images) in g.groups().enumerate() {
             let n = images.len() * g.pixels();
             let col = g.im2col(&x, images.clone());
             let dy_cn = g.gather_images(&dy, images);
-            // dW^T[K, Cout] (+)= col[K, N] · dY^T[N, Cout]
-            gemm(
-                [g.k(), g.cout, n],
-                (&mut dw_t, g.cout, i > 0),
-                (&col, 1, n),
-                (&dy_cn, n, 1),
-            );
+            if transposed {
+                weight_grad_t([g.k(), g.cout, n], &col, &dy_cn, &mut dw_t, i > 0);
+            } else {
+                // dW[Cout, K] (+)= dY[Cout, N] · col^T[N, K]
+                gemm(
+                    [g.cout, g.k(), n],
+                    (&mut dw, g.k(), i > 0),
+                    (&dy_cn, 1, n),
+                    (&col, n, 1),
+                    true,
+                );
+            }
         }
-        let mut dw = vec![0f32; g.cout * g.k()];
-        transpose(&dw_t, g.k(), g.cout, &mut dw);
+        if transposed {
+            transpose(&dw_t, g.k(), g.cout, &mut dw);
+        }
         tensor(dw, [g.cout, g.cin, g.kernel, g.kernel])
     }
 }
@@ -713,12 +726,13 @@ fn tensor<const D: usize>(values: Vec<f32>, shape: [usize; D]) -> FlexTensor {
 
 /// `dst[m, n] (+)= lhs[m, k] · rhs[k, n]`, dst row-major with row stride `dst.1` (added to when
 /// `dst.2`), the operands given by (slice, column stride, row stride) so a transpose is a swap of
-/// strides.
+/// strides; on rayon's threads when `parallel`, else on this one.
 fn gemm(
     [m, n, k]: [usize; 3],
     dst: (&mut [f32], usize, bool),
     lhs: (&[f32], usize, usize),
     rhs: (&[f32], usize, usize),
+    parallel: bool,
 ) {
     let span = |rows: usize, cols: usize, cs: usize, rs: usize| {
         (rows.max(1) - 1) * rs + (cols.max(1) - 1) * cs + 1
@@ -747,9 +761,67 @@ fn gemm(
             false,
             false,
             false,
-            gemm::Parallelism::Rayon(rayon::current_num_threads()),
+            if parallel {
+                gemm::Parallelism::Rayon(rayon::current_num_threads())
+            } else {
+                gemm::Parallelism::None
+            },
         );
     }
+}
+
+/// Pixels per chunk of [`weight_grad_t`]'s split (at most [`WEIGHT_GRAD_CHUNKS`] chunks).
+const WEIGHT_GRAD_CHUNK_PIXELS: usize = 2048;
+const WEIGHT_GRAD_CHUNKS: usize = 8;
+
+/// `dW^T[K, Cout] (+)= col[K, N] · dY^T[N, Cout]` with the pixel axis `N` cut into fixed chunks:
+/// one single-threaded gemm per chunk into its own partial sum, in parallel, then the partials
+/// added in chunk order. The chunks depend on `N` only, not on the threads, so the bits are the
+/// same on every run. Small `N` takes one gemm over the threads.
+fn weight_grad_t(
+    [k, cout, n]: [usize; 3],
+    col: &[f32],
+    dy_cn: &[f32],
+    dst: &mut [f32],
+    accumulate: bool,
+) {
+    let chunks = (n / WEIGHT_GRAD_CHUNK_PIXELS).clamp(1, WEIGHT_GRAD_CHUNKS);
+    if chunks == 1 {
+        gemm(
+            [k, cout, n],
+            (dst, cout, accumulate),
+            (col, 1, n),
+            (dy_cn, n, 1),
+            true,
+        );
+        return;
+    }
+    let per = n.div_ceil(chunks);
+    let mut partials = Scratch::take(chunks * k * cout);
+    partials
+        .par_chunks_mut(k * cout)
+        .enumerate()
+        .for_each(|(c, part)| {
+            let (p0, p1) = (c * per, ((c + 1) * per).min(n));
+            gemm(
+                [k, cout, p1 - p0],
+                (part, cout, false),
+                (&col[p0..], 1, n),
+                (&dy_cn[p0..], n, 1),
+                false,
+            );
+        });
+    const BLOCK: usize = 4096;
+    dst.par_chunks_mut(BLOCK).enumerate().for_each(|(b, d)| {
+        for (j, v) in d.iter_mut().enumerate() {
+            let at = b * BLOCK + j;
+            let mut sum = partials[at];
+            for c in 1..chunks {
+                sum += partials[c * k * cout + at];
+            }
+            *v = if accumulate { *v + sum } else { sum };
+        }
+    });
 }
 
 /// Shapes of one convolution.
@@ -1163,6 +1235,38 @@ mod tests {
                         want.to_bits(),
                         "k{kernel} s{stride} row {r} col {c}"
                     );
+                }
+            }
+        }
+    }
+
+    /// The chunked weight gradient against its definition, with one chunk, several, and the
+    /// most, added to and overwriting the destination.
+    #[test]
+    fn chunked_weight_gradient_is_the_product() {
+        let (k, cout) = (7, 5);
+        for n in [1000, 5000, 40_000] {
+            let col: Vec<f32> = (0..k * n)
+                .map(|i| (i * 7919 % 1000) as f32 / 500.0 - 1.0)
+                .collect();
+            let dy: Vec<f32> = (0..cout * n)
+                .map(|i| (i * 104_729 % 1000) as f32 / 500.0 - 1.0)
+                .collect();
+            for accumulate in [false, true] {
+                let mut got = vec![0.5f32; k * cout];
+                weight_grad_t([k, cout, n], &col, &dy, &mut got, accumulate);
+                for r in 0..k {
+                    for c in 0..cout {
+                        let want: f64 = (0..n)
+                            .map(|p| col[r * n + p] as f64 * dy[c * n + p] as f64)
+                            .sum::<f64>()
+                            + if accumulate { 0.5 } else { 0.0 };
+                        let g = got[r * cout + c] as f64;
+                        assert!(
+                            (g - want).abs() <= 1e-3 * want.abs().max(1.0),
+                            "n {n} [{r},{c}]: {g} vs {want}"
+                        );
+                    }
                 }
             }
         }
