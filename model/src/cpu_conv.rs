@@ -246,6 +246,48 @@ fn conv_forward(g: &Geometry, x: &FlexTensor, weight: &FlexTensor) -> Vec<f32> {
         return winograd_nchw(&x, &w, g.batch, g.cin, g.cout, g.h, g.w);
     }
     let mut y = vec![0f32; g.batch * g.cout * g.pixels()];
+    if g.tiled() {
+        // Tile by tile: each tile's im2col in L2, and its gemm writes the tile's columns of
+        // every output plane of its image.
+        let (p, ow) = (g.pixels(), g.out_w);
+        let phased = g.phases(&x, 0..g.batch);
+        let (_, tiles) = g.tile_rows();
+        let out = SharedOut(y.as_mut_ptr());
+        (0..g.batch * tiles)
+            .into_par_iter()
+            .for_each_init(Vec::new, |col, i| {
+                let (j, t) = (i / tiles, i % tiles);
+                let oys = g.col_tile(&phased, j, t, col);
+                let tn = oys.len() * ow;
+                // SAFETY: the tile writes y[j][co][oys.start·Wo ..][..tn] for co in 0..Cout
+                // (rows p apart), inside y and disjoint from every other tile's; w is
+                // Cout x K row-major and col K x tn row-major, as given.
+                unsafe {
+                    gemm::gemm(
+                        g.cout,
+                        tn,
+                        g.k(),
+                        { out }.0.add(j * g.cout * p + oys.start * ow),
+                        1,
+                        p as isize,
+                        false,
+                        w.as_ptr(),
+                        1,
+                        g.k() as isize,
+                        col.as_ptr(),
+                        1,
+                        tn as isize,
+                        0.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+            });
+        return y;
+    }
     for images in g.groups() {
         let n = images.len() * g.pixels();
         let col = g.im2col(&x, images.clone());
@@ -404,6 +446,13 @@ impl TrainConv for Flex {
         // pixels. With 256 and 512 both orientations run alike and the transpose back would
         // cost more than it saves.
         let transposed = g.cout <= 128;
+        if g.tiled() {
+            let mut dw_t = weight_grad_tiled(&g, &x, &dy);
+            let mut dw = vec![0f32; g.cout * g.k()];
+            transpose(&dw_t, g.k(), g.cout, &mut dw);
+            dw_t.clear();
+            return tensor(dw, [g.cout, g.cin, g.kernel, g.kernel]);
+        }
         let mut dw = vec![0f32; g.cout * g.k()];
         let mut dw_t = Scratch::take(if transposed { g.k() * g.cout } else { 0 });
         for (i, images) in g.groups().enumerate() {
@@ -770,6 +819,49 @@ fn gemm(
     }
 }
 
+/// `dW^T[K, Cout] = Σ col · dY^T` on a large map, from im2col tiles ([`Geometry::col_tile`])
+/// rather than the whole matrix: the batch's tiles are cut into fixed runs, one per
+/// partial sum, each run's tiles added into its partial in order by single-threaded gemms
+/// reading dY in place (`dY^T[tile pixels, Cout]` is a strided view of the NCHW gradient), then
+/// the partials added in run order. The runs depend on the shapes only, so the bits are the
+/// same on every run.
+fn weight_grad_tiled(g: &Geometry, x: &[f32], dy: &[f32]) -> Vec<f32> {
+    let (k, cout, p, ow) = (g.k(), g.cout, g.pixels(), g.out_w);
+    let phased = g.phases(x, 0..g.batch);
+    let (_, tiles) = g.tile_rows();
+    let total = g.batch * tiles;
+    let runs = total.min(WEIGHT_GRAD_CHUNKS);
+    let per = total.div_ceil(runs);
+    let mut partials = vec![0f32; runs * k * cout];
+    partials
+        .par_chunks_mut(k * cout)
+        .enumerate()
+        .for_each(|(run, part)| {
+            let mut col = Vec::new();
+            for (n, i) in (run * per..((run + 1) * per).min(total)).enumerate() {
+                let (j, t) = (i / tiles, i % tiles);
+                let oys = g.col_tile(&phased, j, t, &mut col);
+                let tn = oys.len() * ow;
+                // dW^T[K, Cout] (+)= col[K, tn] · dY^T[tn, Cout]
+                gemm(
+                    [k, cout, tn],
+                    (part, cout, n > 0),
+                    (&col, 1, tn),
+                    (&dy[j * cout * p + oys.start * ow..], p, 1),
+                    false,
+                );
+            }
+        });
+    let (first, rest) = partials.split_at_mut(k * cout);
+    for part in rest.chunks_exact(k * cout) {
+        for (a, b) in first.iter_mut().zip(part) {
+            *a += b;
+        }
+    }
+    partials.truncate(k * cout);
+    partials
+}
+
 /// Pixels per chunk of [`weight_grad_t`]'s split (at most [`WEIGHT_GRAD_CHUNKS`] chunks).
 const WEIGHT_GRAD_CHUNK_PIXELS: usize = 2048;
 const WEIGHT_GRAD_CHUNKS: usize = 8;
@@ -823,6 +915,29 @@ fn weight_grad_t(
         }
     });
 }
+
+/// Output pixels of one im2col tile on the large maps (the stem, and layer1 and layer2 at
+/// 480x640): `K x TILE_PIXELS` floats, 1.2 MB at the stem's `K = 147`, stay in L2 between being
+/// written and read by the gemm. The whole matrix went through memory twice: 45 MB per image at
+/// the stem. The unit tests use a small tile so that their maps take both paths.
+#[cfg(not(test))]
+const TILE_PIXELS: usize = 2048;
+#[cfg(test)]
+const TILE_PIXELS: usize = 64;
+
+/// Input planes as im2col reads them ([`Geometry::phases`]): `[image][ci][phase][iy][wp]`.
+struct Phased<'a> {
+    data: std::borrow::Cow<'a, [f32]>,
+    s: usize,
+    wp: usize,
+}
+
+/// A pointer the tiles of one output write through, each to its own disjoint part.
+#[derive(Clone, Copy)]
+struct SharedOut(*mut f32);
+// SAFETY: only used where every task writes a disjoint set of elements (see its users).
+unsafe impl Send for SharedOut {}
+unsafe impl Sync for SharedOut {}
 
 /// Shapes of one convolution.
 #[derive(Debug, Clone, Copy)]
@@ -900,30 +1015,41 @@ impl Geometry {
     }
 
     /// `col[K, N]`: row `(ci, ky, kx)`, column `(image - first) · P + oy · Wo + ox`.
-    ///
-    /// With a stride `s > 1` and a kernel wider than one tap, the input rows are first split into
-    /// `s` phases (columns `j·s + r` for phase `r`), so that every run of a col row is one
-    /// contiguous copy: the strided gather had made the stem's im2col (147 rows of 7x7/2 taps)
-    /// cost as much as its gemm. A 1x1 kernel reads each input once, so it gathers directly.
     fn im2col(&self, x: &[f32], images: std::ops::Range<usize>) -> Scratch {
-        let (p, kk, s) = (self.pixels(), self.kernel * self.kernel, self.stride);
+        let p = self.pixels();
         let n = images.len() * p;
+        let phased = self.phases(x, images.clone());
+        let mut col = Scratch::take(self.k() * n);
+        col.par_chunks_mut(n).enumerate().for_each(|(r, row)| {
+            for (j, dst) in row.chunks_exact_mut(p).enumerate() {
+                self.fill_col_row(&phased, j, r, 0..self.out_h, dst);
+            }
+        });
+        col
+    }
+
+    /// The input planes of `images` as im2col reads them: as they are, or with a stride
+    /// `s > 1` and a kernel wider than one tap, each row split into `s` phases (columns `j·s + r`
+    /// for phase `r`), so that every run of a col row is one contiguous copy: the strided
+    /// gather had made the stem's im2col (147 rows of 7x7/2 taps) cost as much as its gemm. A
+    /// 1x1 kernel reads each input once, so it gathers directly.
+    fn phases<'a>(&self, x: &'a [f32], images: std::ops::Range<usize>) -> Phased<'a> {
         let hw = self.h * self.w;
-        let first = images.start;
-        // Phase-split planes: `[image][ci][phase][iy][j]`, row width `wp = ceil(w / s)`.
-        let split = s > 1 && self.kernel > 1;
-        let (s, wp) = if split {
-            (s, self.w.div_ceil(s))
-        } else {
-            (1, self.w)
-        };
-        let phased: std::borrow::Cow<'_, [f32]> = if !split {
-            std::borrow::Cow::Borrowed(&x[first * self.cin * hw..images.end * self.cin * hw])
-        } else {
-            let plane = s * self.h * wp;
-            let mut out = vec![0f32; images.len() * self.cin * plane];
-            out.par_chunks_mut(plane).enumerate().for_each(|(i, dst)| {
-                let src = &x[(first * self.cin + i) * hw..][..hw];
+        let s = self.stride;
+        let planes = &x[images.start * self.cin * hw..images.end * self.cin * hw];
+        if s == 1 || self.kernel == 1 {
+            return Phased {
+                data: std::borrow::Cow::Borrowed(planes),
+                s: 1,
+                wp: self.w,
+            };
+        }
+        let wp = self.w.div_ceil(s);
+        let plane = s * self.h * wp;
+        let mut out = vec![0f32; images.len() * self.cin * plane];
+        out.par_chunks_mut(plane)
+            .zip(planes.par_chunks(hw))
+            .for_each(|(dst, src)| {
                 for (iy, row) in src.chunks_exact(self.w).enumerate() {
                     for r in 0..s {
                         let d = &mut dst[(r * self.h + iy) * wp..][..wp];
@@ -933,45 +1059,83 @@ impl Geometry {
                     }
                 }
             });
-            std::borrow::Cow::Owned(out)
-        };
-        let (plane_len, row_len) = (s * self.h * wp, wp);
-        let stride = self.stride;
-        let mut col = Scratch::take(self.k() * n);
-        col.par_chunks_mut(n).enumerate().for_each(|(r, row)| {
-            let (ci, ky, kx) = (r / kk, r % kk / self.kernel, r % self.kernel);
-            let (oys, iy0) = self.valid(ky, self.h, self.out_h);
-            let (oxs, ix0) = self.valid(kx, self.w, self.out_w);
-            // Input column `ix0 + t·stride` is phase `ix0 % s`, index `ix0 / s + t` in it (with
-            // `s = 1`, the plane itself, read every `stride`-th column).
-            let (phase, j0) = (ix0 % s, ix0 / s);
-            let step = stride / s;
-            for j in 0..images.len() {
-                let plane = &phased[(j * self.cin + ci) * plane_len..][..plane_len];
-                // The taps that fall on the padding: zeros (the buffer is reused).
-                for (oy, out) in row[j * p..][..p].chunks_exact_mut(self.out_w).enumerate() {
-                    if oys.contains(&oy) {
-                        out[..oxs.start].fill(0.0);
-                        out[oxs.end..].fill(0.0);
-                    } else {
-                        out.fill(0.0);
-                    }
-                }
-                for (t, oy) in oys.clone().enumerate() {
-                    let iy = iy0 + t * stride;
-                    let src = &plane[(phase * self.h + iy) * row_len + j0..];
-                    let dst = &mut row[j * p + oy * self.out_w..][oxs.clone()];
-                    if step == 1 {
-                        dst.copy_from_slice(&src[..dst.len()]);
-                    } else {
-                        for (d, v) in dst.iter_mut().zip(src.iter().step_by(step)) {
-                            *d = *v;
-                        }
-                    }
+        Phased {
+            data: std::borrow::Cow::Owned(out),
+            s,
+            wp,
+        }
+    }
+
+    /// Row `r = (ci, ky, kx)` of image `j`'s im2col over output rows `oys`, into `dst`
+    /// (`oys.len() · Wo` floats, every one written: zeros where the tap falls on the padding).
+    fn fill_col_row(
+        &self,
+        phased: &Phased<'_>,
+        j: usize,
+        r: usize,
+        oys: std::ops::Range<usize>,
+        dst: &mut [f32],
+    ) {
+        let kk = self.kernel * self.kernel;
+        let (ci, ky, kx) = (r / kk, r % kk / self.kernel, r % self.kernel);
+        let (valid_y, iy0) = self.valid(ky, self.h, self.out_h);
+        let (valid_x, ix0) = self.valid(kx, self.w, self.out_w);
+        let Phased { data, s, wp } = phased;
+        let (s, wp) = (*s, *wp);
+        let plane_len = s * self.h * wp;
+        let plane = &data[(j * self.cin + ci) * plane_len..][..plane_len];
+        // Input column `ix0 + t·stride` is phase `ix0 % s`, index `ix0 / s + t` in it (with
+        // `s = 1`, the plane itself, read every `stride`-th column).
+        let (phase, j0) = (ix0 % s, ix0 / s);
+        let step = self.stride / s;
+        for (oy, out) in oys.zip(dst.chunks_exact_mut(self.out_w)) {
+            if !valid_y.contains(&oy) {
+                out.fill(0.0);
+                continue;
+            }
+            out[..valid_x.start].fill(0.0);
+            out[valid_x.end..].fill(0.0);
+            let iy = iy0 + (oy - valid_y.start) * self.stride;
+            let src = &plane[(phase * self.h + iy) * wp + j0..];
+            let d = &mut out[valid_x.clone()];
+            if step == 1 {
+                d.copy_from_slice(&src[..d.len()]);
+            } else {
+                for (dv, v) in d.iter_mut().zip(src.iter().step_by(step)) {
+                    *dv = *v;
                 }
             }
-        });
-        col
+        }
+    }
+
+    /// Whether this convolution's im2col is made tile by tile ([`conv_forward`],
+    /// [`weight_grad_tiled`]): maps of at least one tile per image.
+    fn tiled(&self) -> bool {
+        self.pixels() >= TILE_PIXELS
+    }
+
+    /// Output rows per im2col tile, and tiles per image.
+    fn tile_rows(&self) -> (usize, usize) {
+        let rows = (TILE_PIXELS / self.out_w).max(1);
+        (rows, self.out_h.div_ceil(rows))
+    }
+
+    /// Tile `t` of image `j`: its output rows, and its im2col (`K x rows·Wo`) in `col`.
+    fn col_tile(
+        &self,
+        phased: &Phased<'_>,
+        j: usize,
+        t: usize,
+        col: &mut Vec<f32>,
+    ) -> std::ops::Range<usize> {
+        let (rows, _) = self.tile_rows();
+        let oys = t * rows..((t + 1) * rows).min(self.out_h);
+        let tn = oys.len() * self.out_w;
+        col.resize(self.k() * tn, 0.0);
+        for (r, dst) in col.chunks_exact_mut(tn).enumerate() {
+            self.fill_col_row(phased, j, r, oys.clone(), dst);
+        }
+        oys
     }
 
     /// Adds `dcol[K, N]` back into the input gradient's planes of `images`.
