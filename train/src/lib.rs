@@ -24,6 +24,23 @@ pub use trainer::{Outcome, train};
 
 use std::path::{Path, PathBuf};
 
+/// Keeps glibc's malloc from handing freed tensor buffers back to the kernel: blocks under 32 MB
+/// come from the heap (the default threshold starts at 128 KB and only grows as large blocks
+/// are freed), and the heap's top is not trimmed. Without it a training step's tensors of a few
+/// MB each came back as fresh pages every step, faulted in and zeroed by the kernel on the
+/// thread that allocates (clear_page was 6% of the main worker's samples in a state-only
+/// `act-train bench`; page faults 451-590 K against 283-302 K with this, CPUs busy 1.41-1.48
+/// against 1.50-1.55). Memory stays at the step's peak, which it reaches every step anyway.
+/// A no-op where the C library is not glibc.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets malloc's parameters; it is called before any other thread runs.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
     #[error("{path}: {message}")]

@@ -88,6 +88,7 @@ enum Format {
 }
 
 fn main() -> Result<()> {
+    act_train::keep_freed_memory();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
