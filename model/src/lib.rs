@@ -23,6 +23,7 @@ pub mod cpu_linear;
 pub mod cpu_trunk;
 pub mod cvae;
 pub mod dropout;
+pub mod layer_norm;
 pub mod loss;
 pub mod normalize;
 pub mod position;

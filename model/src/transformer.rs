@@ -13,6 +13,7 @@ use crate::ModelError;
 use crate::config::{ActConfig, Activation};
 use crate::cpu_linear::CpuLinear;
 use crate::dropout::dropout;
+use crate::layer_norm::layer_norm;
 
 fn mha(c: &ActConfig, device: &Device) -> MultiHeadAttention {
     MultiHeadAttentionConfig::new(c.dim_model, c.n_heads)
@@ -175,7 +176,7 @@ impl EncoderLayer {
     ) -> Tensor<3> {
         let skip = x.clone();
         let x = if self.pre_norm {
-            self.norm1.forward(x)
+            layer_norm(&self.norm1, x)
         } else {
             x
         };
@@ -188,16 +189,16 @@ impl EncoderLayer {
         );
         let x = skip + dropout(&self.dropout1, context);
         let (skip, x) = if self.pre_norm {
-            (x.clone(), self.norm2.forward(x))
+            (x.clone(), layer_norm(&self.norm2, x))
         } else {
-            let x = self.norm1.forward(x);
+            let x = layer_norm(&self.norm1, x);
             (x.clone(), x)
         };
         let x = skip + dropout(&self.dropout2, self.ff.forward(x));
         if self.pre_norm {
             x
         } else {
-            self.norm2.forward(x)
+            layer_norm(&self.norm2, x)
         }
     }
 }
@@ -237,7 +238,7 @@ impl Encoder {
             x = l.forward(x, pos, key_padding_mask.clone());
         }
         match &self.norm {
-            Some(n) => n.forward(x),
+            Some(n) => layer_norm(n, x),
             None => x,
         }
     }
@@ -293,7 +294,7 @@ impl DecoderLayer {
     ) -> (Tensor<3>, Tensor<3>) {
         let skip = x.clone();
         let x = if self.pre_norm {
-            self.norm1.forward(x)
+            layer_norm(&self.norm1, x)
         } else {
             x
         };
@@ -304,9 +305,9 @@ impl DecoderLayer {
                 attend(&self.self_attn, None, [qk.clone(), qk, x], None),
             );
         if self.pre_norm {
-            (x.clone(), self.norm2.forward(x))
+            (x.clone(), layer_norm(&self.norm2, x))
         } else {
-            let x = self.norm1.forward(x);
+            let x = layer_norm(&self.norm1, x);
             (x.clone(), x)
         }
     }
@@ -330,16 +331,16 @@ impl DecoderLayer {
         );
         let x = skip + dropout(&self.dropout2, context);
         let (skip, x) = if self.pre_norm {
-            (x.clone(), self.norm3.forward(x))
+            (x.clone(), layer_norm(&self.norm3, x))
         } else {
-            let x = self.norm2.forward(x);
+            let x = layer_norm(&self.norm2, x);
             (x.clone(), x)
         };
         let x = skip + dropout(&self.dropout3, self.ff.forward(x));
         if self.pre_norm {
             x
         } else {
-            self.norm3.forward(x)
+            layer_norm(&self.norm3, x)
         }
     }
 
@@ -380,7 +381,7 @@ impl Decoder {
         memory_pos: &Tensor<3>,
     ) -> Tensor<3> {
         match self.layers.first() {
-            None => self.norm.forward(x),
+            None => layer_norm(&self.norm, x),
             Some(l0) => {
                 let first = l0.self_attention_block(x, query_pos);
                 self.forward_from(first, memory, query_pos, memory_pos)
@@ -408,6 +409,6 @@ impl Decoder {
         for l in &self.layers[1..] {
             x = l.forward(x, memory, query_pos, memory_pos);
         }
-        self.norm.forward(x)
+        layer_norm(&self.norm, x)
     }
 }
