@@ -10,8 +10,19 @@
 //! into the pixel axis:
 //!
 //! - forward: `Y[Cout, N] = W[Cout, K] · col[K, N]`, `K = Cin·kh·kw`, `N = images · Ho·Wo`;
-//! - weight gradient: `dW[Cout, K] = dY[Cout, N] · col[K, N]^T`, accumulated over groups;
+//! - weight gradient: `dW[Cout, K] = dY[Cout, N] · col[K, N]^T`, accumulated over groups; with
+//!   64 or 128 output channels its transpose `dW^T = col · dY^T`, the pixel axis cut into fixed
+//!   chunks, one single-threaded gemm each ([`weight_grad_t`]): the gemm crate neither splits a
+//!   product over its reduction axis nor runs the thin `Cout x K` orientation fast;
 //! - input gradient: `dcol[K, N] = W^T · dY`, scattered back by col2im, image by image.
+//!
+//! On maps of at least [`TILE_PIXELS`] output pixels (the stem; layer1 and layer2 at 480x640)
+//! the forward and the weight gradient make the im2col tile by tile instead, each tile in L2 from
+//! being written to being read, and the weight gradient reads dY in place: the whole matrix was
+//! 45 MB per image at the stem, written and read back through memory. Strided kernels read
+//! phase-split input rows, so every run of an im2col row is one copy. The im2col matrices and
+//! gathered gradients are reused buffers ([`Scratch`]): fresh ones of this size came from mmap,
+//! their page faults and zeroing as costly as filling them.
 //!
 //! The 3x3 stride-1 convolutions on maps of at least 256 pixels take [`winograd`] (as at
 //! inference) for the forward and the input gradient instead: the input gradient of such a
@@ -24,9 +35,10 @@
 //! beside the previous build) from 117-142 to 106-111 ms forward and 275-303 to 250-274 ms
 //! backward.
 //!
-//! The gemm crate splits each call over the output tile, and the Winograd passes split over
-//! tiles, so every sum runs in a fixed order and a step gives the same bits on every run (exact
-//! resume depends on it; a test holds it).
+//! The gemm crate splits each call over the output tile, the Winograd passes split over tiles,
+//! and the chunked weight gradients add their partial sums in chunk order, so every sum runs in
+//! a fixed order and a step gives the same bits on every run (exact resume depends on it; a test
+//! holds it).
 //!
 //! Only square convolutions without groups or dilation come here (all of ResNet-18's and the
 //! 1x1 input projection); the rest, and every other device, keep burn's `conv2d`.
@@ -689,18 +701,20 @@ fn conv_grads<B: Backend + TrainConv>(
     }
 }
 
-/// `w'[ci][co][ky][kx] = w[co][ci][2 - ky][2 - kx]` for a `[cout][cin][3][3]` kernel.
+/// `w'[ci][co][ky][kx] = w[co][ci][2 - ky][2 - kx]` for a `[cout][cin][3][3]` kernel, in
+/// parallel over `ci`.
 fn flip_kernel(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
     let mut out = vec![0f32; w.len()];
-    for co in 0..cout {
-        for ci in 0..cin {
-            let src = &w[(co * cin + ci) * 9..][..9];
-            let dst = &mut out[(ci * cout + co) * 9..][..9];
-            for (t, d) in dst.iter_mut().enumerate() {
-                *d = src[8 - t];
+    out.par_chunks_mut(cout * 9)
+        .enumerate()
+        .for_each(|(ci, block)| {
+            for (co, dst) in block.chunks_exact_mut(9).enumerate() {
+                let src = &w[(co * cin + ci) * 9..][..9];
+                for (t, d) in dst.iter_mut().enumerate() {
+                    *d = src[8 - t];
+                }
             }
-        }
-    }
+        });
     out
 }
 
@@ -737,23 +751,26 @@ fn winograd_nchw(
     y
 }
 
-/// `dst[c][r] = src[r][c]` for a `rows x cols` row-major `src`, in parallel over blocks of
-/// destination rows.
+/// `dst[c][r] = src[r][c]` for a `rows x cols` row-major `src`, in parallel over 64 x 64 tiles.
+/// (By blocks of destination rows only, a map with 64 channels was one block: the NHWC-to-NCHW
+/// transposes around layer1's Winograd ran on one thread, 7.6 ms a call at 2 x 480x640.)
 fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
     const BLOCK: usize = 64;
-    dst.par_chunks_mut(BLOCK * rows)
-        .enumerate()
-        .for_each(|(cb, block)| {
-            let c0 = cb * BLOCK;
-            for r0 in (0..rows).step_by(BLOCK) {
-                for c in c0..(c0 + BLOCK).min(cols) {
-                    let d = &mut block[(c - c0) * rows..][..rows];
-                    for r in r0..(r0 + BLOCK).min(rows) {
-                        d[r] = src[r * cols + c];
-                    }
-                }
+    assert!(src.len() >= rows * cols && dst.len() >= rows * cols);
+    let (rb, cb) = (rows.div_ceil(BLOCK), cols.div_ceil(BLOCK));
+    let out = SharedOut(dst.as_mut_ptr());
+    (0..rb * cb).into_par_iter().for_each(|t| {
+        let (r0, c0) = ((t / cb) * BLOCK, (t % cb) * BLOCK);
+        let (r1, c1) = ((r0 + BLOCK).min(rows), (c0 + BLOCK).min(cols));
+        for c in c0..c1 {
+            // SAFETY: this tile alone writes dst[c][r0..r1], inside dst (cols rows of `rows`).
+            let d =
+                unsafe { std::slice::from_raw_parts_mut({ out }.0.add(c * rows + r0), r1 - r0) };
+            for (v, r) in d.iter_mut().zip(r0..r1) {
+                *v = src[r * cols + c];
             }
-        });
+        }
+    });
 }
 
 /// A Flex tensor's values, contiguous (a copy only when they are not).

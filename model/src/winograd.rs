@@ -207,20 +207,23 @@ impl Weights {
 }
 
 /// `U = G g Gt` for every channel pair, as `[N²][cin][cout]`. Training transforms the weights
-/// at every step, so both passes run in parallel: the transforms by input channel into
-/// `[cin][N²][cout]` (a block small enough for L2 each), then whole `cout` rows into place.
+/// at every step, so this is one parallel pass: a task takes [`LANES`] output channels, reads
+/// their kernels in order and writes runs of `LANES` floats (one cache line) per point and input
+/// channel. (Tasks by input channel, through a `[cin][N²][cout]` buffer and a second pass, read
+/// each kernel row `cin · 9` floats from the last: 15 ms a step for layer4's 512x512 at F(2x2).)
 fn transform_weights<const M: usize, const N: usize, T: Transform<M, N>>(
     w: &[f32],
     cin: usize,
     cout: usize,
 ) -> Vec<f32> {
     let points = N * N;
-    let mut by_cin = vec![0f32; cin * points * cout];
-    by_cin
-        .par_chunks_mut(points * cout)
-        .enumerate()
-        .for_each(|(ci, block)| {
-            for co in 0..cout {
+    let mut u = vec![0f32; points * cin * cout];
+    let out = SharedOut(u.as_mut_ptr());
+    (0..cout.div_ceil(LANES)).into_par_iter().for_each(|block| {
+        let cos = block * LANES..((block + 1) * LANES).min(cout);
+        let mut run = [[0f32; LANES]; 36];
+        for ci in 0..cin {
+            for (l, co) in cos.clone().enumerate() {
                 let g = &w[(co * cin + ci) * 9..][..9];
                 // G g (N x 3), column by column, then (G g) Gt row by row.
                 let cols: [[f32; N]; 3] =
@@ -228,21 +231,29 @@ fn transform_weights<const M: usize, const N: usize, T: Transform<M, N>>(
                 for i in 0..N {
                     let row = T::weight([cols[0][i], cols[1][i], cols[2][i]]);
                     for (j, v) in row.into_iter().enumerate() {
-                        block[(i * N + j) * cout + co] = v;
+                        run[i * N + j][l] = v;
                     }
                 }
             }
-        });
-    let mut u = vec![0f32; points * cin * cout];
-    u.par_chunks_mut(cin * cout)
-        .enumerate()
-        .for_each(|(p, dst)| {
-            for (ci, row) in dst.chunks_exact_mut(cout).enumerate() {
-                row.copy_from_slice(&by_cin[(ci * points + p) * cout..][..cout]);
+            for (p, r) in run.iter().enumerate().take(points) {
+                let at = (p * cin + ci) * cout + cos.start;
+                // SAFETY: this task alone writes columns `cos` of u's rows; `at + cos.len()` ends
+                // inside row `(p, ci)` of u (points · cin rows of cout floats).
+                unsafe {
+                    std::ptr::copy_nonoverlapping(r.as_ptr(), { out }.0.add(at), cos.len());
+                }
             }
-        });
+        }
+    });
     u
 }
+
+/// A pointer that parallel tasks write disjoint elements through.
+#[derive(Clone, Copy)]
+struct SharedOut(*mut f32);
+// SAFETY: only used where every task writes its own elements (see the users).
+unsafe impl Send for SharedOut {}
+unsafe impl Sync for SharedOut {}
 
 /// One NHWC image in, one out: shapes and the epilogue.
 pub struct Conv<'a> {
