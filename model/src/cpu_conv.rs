@@ -353,20 +353,31 @@ fn conv_bn_forward(
 }
 
 /// `grad` masked by ReLU where `output` is given (burn-flex's `relu_backward`: kept where the
-/// output is > 0 or NaN), then times the batch norm's `scale` per channel, in one pass.
-fn bn_backward(grad: &FlexTensor, output: Option<&FlexTensor>, scale: &[f32]) -> FlexTensor {
+/// output is > 0 or NaN), then times the batch norm's `scale` per channel, in one pass: in
+/// place when `grad` owns its buffer alone (a copy had made the stem's, 39 MB at 2 x 480x640,
+/// cost 27 ms).
+fn bn_backward(mut grad: FlexTensor, output: Option<&FlexTensor>, scale: &[f32]) -> FlexTensor {
     let shape = grad.layout().shape().to_vec();
     let (cout, p) = (shape[1], shape[2..].iter().product::<usize>());
-    let mut g = f32s(grad).into_owned();
     let output = output.map(f32s);
-    g.par_chunks_mut(p).enumerate().for_each(|(plane, gp)| {
-        let s = scale[plane % cout];
-        let out = output.as_ref().map(|o| &o[plane * p..][..p]);
-        for (i, v) in gp.iter_mut().enumerate() {
-            let kept = out.is_none_or(|o| o[i].is_nan() || o[i] > 0.0);
-            *v = if kept { *v } else { 0.0 } * s;
-        }
-    });
+    let apply = |g: &mut [f32]| {
+        g.par_chunks_mut(p).enumerate().for_each(|(plane, gp)| {
+            let s = scale[plane % cout];
+            let out = output.as_ref().map(|o| &o[plane * p..][..p]);
+            for (i, v) in gp.iter_mut().enumerate() {
+                let kept = out.is_none_or(|o| o[i].is_nan() || o[i] > 0.0);
+                *v = if kept { *v } else { 0.0 } * s;
+            }
+        })
+    };
+    if let (Some((start, end)), DType::F32) = (grad.layout().contiguous_offsets(), grad.dtype())
+        && let Some(storage) = grad.try_storage_mut::<f32>()
+    {
+        apply(&mut storage[start..end]);
+        return grad;
+    }
+    let mut g = f32s(&grad).into_owned();
+    apply(&mut g);
     tensor(g, [shape[0], shape[1], shape[2], shape[3]])
 }
 
@@ -401,11 +412,11 @@ impl TrainConv for Flex {
     }
 
     fn act_bn_backward(grad: FlexTensor, scale: Vec<f32>) -> FlexTensor {
-        bn_backward(&grad, None, &scale)
+        bn_backward(grad, None, &scale)
     }
 
     fn act_relu_bn_backward(grad: FlexTensor, output: FlexTensor, scale: Vec<f32>) -> FlexTensor {
-        bn_backward(&grad, Some(&output), &scale)
+        bn_backward(grad, Some(&output), &scale)
     }
 
     fn act_conv2d_x_backward(
