@@ -59,7 +59,7 @@ use burn::tensor::{DType, Device, Tensor, TensorData};
 use rayon::prelude::*;
 
 use crate::cpu_trunk::{WINOGRAD_MIN_PIXELS, winograd_tile};
-use crate::winograd;
+use crate::winograd::{self, SharedOut};
 
 /// At most this many floats of im2col matrix per gemm group (64 MB); a group has at least one
 /// image. The unit tests use a small bound so that they see groups of one and of several images.
@@ -464,19 +464,17 @@ impl TrainConv for Flex {
         let (x, dy) = (f32s(&x), f32s(&grad));
         // With few output channels (64 or 128: the stem, layer1, layer2) the gemm computes the
         // transpose, dW^T[K, Cout] = col · dY^T, its pixel axis split across the threads
-        // ([`weight_grad_t`]): the gemm crate runs dW[Cout, K] = dY · col^T there 1.6-3.4x
-        // slower (layer1 at batch 8, 96x128: 9.5 ms against 2.9), and splits neither over the
-        // pixels. With 256 and 512 both orientations run alike and the transpose back would
-        // cost more than it saves.
-        let transposed = g.cout <= 128;
+        // ([`weight_grad_t`]); the gemm crate runs dW[Cout, K] = dY · col^T there 2-4x slower
+        // and splits neither over the pixels (`time_weight_grad`, batch 8 at 96x128: the stem
+        // 14.7 ms against 3.4, layer1 12.3 against 2.8). With 256 and 512 channels the
+        // orientations run alike, the split is slower, and the transpose back costs more than
+        // it saves. Large maps take the tiles of [`weight_grad_tiled`].
+        let mut dw = vec![0f32; g.cout * g.k()];
         if g.tiled() {
-            let mut dw_t = weight_grad_tiled(&g, &x, &dy);
-            let mut dw = vec![0f32; g.cout * g.k()];
-            transpose(&dw_t, g.k(), g.cout, &mut dw);
-            dw_t.clear();
+            transpose(&weight_grad_tiled(&g, &x, &dy), g.k(), g.cout, &mut dw);
             return tensor(dw, [g.cout, g.cin, g.kernel, g.kernel]);
         }
-        let mut dw = vec![0f32; g.cout * g.k()];
+        let transposed = g.cout <= 128;
         let mut dw_t = Scratch::take(if transposed { g.k() * g.cout } else { 0 });
         for (i, images) in g.groups().enumerate() {
             let n = images.len() * g.pixels();
@@ -959,13 +957,6 @@ struct Phased<'a> {
     s: usize,
     wp: usize,
 }
-
-/// A pointer the tiles of one output write through, each to its own disjoint part.
-#[derive(Clone, Copy)]
-struct SharedOut(*mut f32);
-// SAFETY: only used where every task writes a disjoint set of elements (see its users).
-unsafe impl Send for SharedOut {}
-unsafe impl Sync for SharedOut {}
 
 /// Shapes of one convolution.
 #[derive(Debug, Clone, Copy)]

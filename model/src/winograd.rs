@@ -248,9 +248,9 @@ fn transform_weights<const M: usize, const N: usize, T: Transform<M, N>>(
     u
 }
 
-/// A pointer that parallel tasks write disjoint elements through.
+/// A pointer that parallel tasks write disjoint elements through (here and in `cpu_conv`).
 #[derive(Clone, Copy)]
-struct SharedOut(*mut f32);
+pub(crate) struct SharedOut(pub(crate) *mut f32);
 // SAFETY: only used where every task writes its own elements (see the users).
 unsafe impl Send for SharedOut {}
 unsafe impl Sync for SharedOut {}
