@@ -483,9 +483,24 @@ mod tests {
     #[test]
     fn winograd_matches_im2col() {
         let device = Device::flex();
-        let conv = Conv2dConfig::new([32, 48], [3, 3])
+        let mut conv = Conv2dConfig::new([32, 48], [3, 3])
             .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
             .init(&device);
+        // Fixed weights in the range of the default init (±1/sqrt(fan-in)): drawn from the
+        // process-wide generator, the other tests' draws changed them from run to run, and with
+        // them the rounding this tolerance is set against.
+        let w: Vec<f32> = (0..48 * 32 * 9)
+            .map(|i| ((i * 7919 % 1000) as f32 / 500.0 - 1.0) / (32.0 * 9.0f32).sqrt())
+            .collect();
+        conv.weight = Param::from_tensor(Tensor::from_data(
+            TensorData::new(w, [48, 32, 3, 3]),
+            &device,
+        ));
+        let bias: Vec<f32> = (0..48).map(|i| (i % 7) as f32 * 0.02 - 0.06).collect();
+        conv.bias = Some(Param::from_tensor(Tensor::from_data(
+            TensorData::new(bias, [48]),
+            &device,
+        )));
         let packed = PackedConv::new(&conv).unwrap();
         let weight = to_vec(conv.weight.val().into_data(), "weight").unwrap();
         // 17x23: one block of tiles; 61x77: several blocks (for both tile sizes), in parallel.
