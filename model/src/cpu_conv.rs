@@ -471,7 +471,9 @@ impl TrainConv for Flex {
         // it saves. Large maps take the tiles of [`weight_grad_tiled`].
         let mut dw = vec![0f32; g.cout * g.k()];
         if g.tiled() {
-            transpose(&weight_grad_tiled(&g, &x, &dy), g.k(), g.cout, &mut dw);
+            let mut dw_t = Scratch::take(g.k() * g.cout);
+            weight_grad_tiled(&g, &x, &dy, &mut dw_t);
+            transpose(&dw_t, g.k(), g.cout, &mut dw);
             return tensor(dw, [g.cout, g.cin, g.kernel, g.kernel]);
         }
         let transposed = g.cout <= 128;
@@ -851,14 +853,15 @@ fn gemm(
 /// reading dY in place (`dY^T[tile pixels, Cout]` is a strided view of the NCHW gradient), then
 /// the partials added in run order. The runs depend on the shapes only, so the bits are the
 /// same on every run.
-fn weight_grad_tiled(g: &Geometry, x: &[f32], dy: &[f32]) -> Vec<f32> {
+fn weight_grad_tiled(g: &Geometry, x: &[f32], dy: &[f32], dst: &mut [f32]) {
     let (k, cout, p, ow) = (g.k(), g.cout, g.pixels(), g.out_w);
     let phased = g.phases(x, 0..g.batch);
     let (_, tiles) = g.tile_rows();
     let total = g.batch * tiles;
-    let runs = total.min(WEIGHT_GRAD_CHUNKS);
-    let per = total.div_ceil(runs);
-    let mut partials = vec![0f32; runs * k * cout];
+    // Every run holds at least one tile, so each partial is written whole.
+    let per = total.div_ceil(total.min(WEIGHT_GRAD_CHUNKS));
+    let runs = total.div_ceil(per);
+    let mut partials = Scratch::take(runs * k * cout);
     partials
         .par_chunks_mut(k * cout)
         .enumerate()
@@ -878,14 +881,25 @@ fn weight_grad_tiled(g: &Geometry, x: &[f32], dy: &[f32]) -> Vec<f32> {
                 );
             }
         });
-    let (first, rest) = partials.split_at_mut(k * cout);
-    for part in rest.chunks_exact(k * cout) {
-        for (a, b) in first.iter_mut().zip(part) {
-            *a += b;
+    add_partials(&partials, dst, false);
+}
+
+/// `dst (+)= Σ partials`, the partials (`dst`-sized, back to back) added in order, in parallel
+/// over blocks of `dst`.
+fn add_partials(partials: &[f32], dst: &mut [f32], accumulate: bool) {
+    const BLOCK: usize = 4096;
+    let len = dst.len();
+    dst.par_chunks_mut(BLOCK).enumerate().for_each(|(b, d)| {
+        for (j, v) in d.iter_mut().enumerate() {
+            let at = b * BLOCK + j;
+            let sum = partials[at..]
+                .iter()
+                .step_by(len)
+                .skip(1)
+                .fold(partials[at], |s, p| s + p);
+            *v = if accumulate { *v + sum } else { sum };
         }
-    }
-    partials.truncate(k * cout);
-    partials
+    });
 }
 
 /// Pixels per chunk of [`weight_grad_t`]'s split (at most [`WEIGHT_GRAD_CHUNKS`] chunks).
@@ -929,17 +943,7 @@ fn weight_grad_t(
                 false,
             );
         });
-    const BLOCK: usize = 4096;
-    dst.par_chunks_mut(BLOCK).enumerate().for_each(|(b, d)| {
-        for (j, v) in d.iter_mut().enumerate() {
-            let at = b * BLOCK + j;
-            let mut sum = partials[at];
-            for c in 1..chunks {
-                sum += partials[c * k * cout + at];
-            }
-            *v = if accumulate { *v + sum } else { sum };
-        }
-    });
+    add_partials(&partials, dst, accumulate);
 }
 
 /// Output pixels of one im2col tile on the large maps (the stem, and layer1 and layer2 at
@@ -1418,6 +1422,21 @@ mod tests {
                         want.to_bits(),
                         "k{kernel} s{stride} row {r} col {c}"
                     );
+                }
+            }
+            // The tiles of image 1 (the tiled path's im2col), each into a buffer of exactly
+            // its size full of NaN, are the same columns.
+            let phased = g.phases(&x, 0..batch);
+            let (rows, tiles) = g.tile_rows();
+            for t in 0..tiles {
+                let oys = t * rows..((t + 1) * rows).min(g.out_h);
+                let tn = oys.len() * g.out_w;
+                let mut tile = vec![f32::NAN; g.k() * tn];
+                assert_eq!(g.col_tile(&phased, 1, t, &mut tile), oys);
+                for (r, tr) in tile.chunks_exact(tn).enumerate() {
+                    let want = &col[r * n + oys.start * g.out_w..][..tn];
+                    let same = tr.iter().zip(want).all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(same, "k{kernel} s{stride} tile {t} row {r}");
                 }
             }
         }

@@ -4,7 +4,8 @@
 //! Under autodiff burn computes `LayerNorm` from its parts (mean, subtract, square, mean, add
 //! epsilon, square root, divide, scale, shift), each a tracked op into a fresh buffer, and their
 //! backward steps one by one, on one thread: ACT normalizes after every attention and feed-forward
-//! block (12 layer norms a step, over `[batch · tokens, 512]`), and a state-only step's second
+//! block (20 layer norms a step with LeRobot's defaults: 8 in the VAE encoder, 8 in the encoder,
+//! 4 in the decoder, over `[batch · tokens, 512]`), and a state-only step's second
 //! thread sat idle through them. Here the forward is `(x - mean) / sqrt(var + eps) · gamma + beta`
 //! per row, in burn's order of operations, and the backward is the usual closed form,
 //! `dx = (g - mean(g) - x̂ · mean(g · x̂)) / sqrt(var + eps)` with `g = dy · gamma`, and
