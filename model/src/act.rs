@@ -12,6 +12,7 @@ use crate::config::ActConfig;
 use crate::cpu_conv::conv2d;
 use crate::cpu_trunk::CpuVisionTrunk;
 use crate::cvae::{Latent, VaeEncoder};
+use crate::linear::linear;
 use crate::position::sine_2d;
 use crate::transformer::{Decoder, Encoder};
 
@@ -170,13 +171,10 @@ impl Act {
         };
 
         let d = c.dim_model;
-        let mut tokens: Vec<Tensor<3>> = vec![
-            self.encoder_latent_input_proj
-                .forward(latent_sample)
-                .unsqueeze_dim(1),
-        ];
+        let mut tokens: Vec<Tensor<3>> =
+            vec![linear(&self.encoder_latent_input_proj, latent_sample).unsqueeze_dim(1)];
         match (&self.encoder_robot_state_input_proj, &input.state) {
-            (Some(p), Some(s)) => tokens.push(p.forward(s.clone()).unsqueeze_dim(1)),
+            (Some(p), Some(s)) => tokens.push(linear(p, s.clone()).unsqueeze_dim(1)),
             (Some(_), None) => {
                 return Err(ModelError::Input(
                     "the policy reads observation.state, the batch has none".into(),
@@ -185,7 +183,7 @@ impl Act {
             _ => {}
         }
         match (&self.encoder_env_state_input_proj, &input.env_state) {
-            (Some(p), Some(e)) => tokens.push(p.forward(e.clone()).unsqueeze_dim(1)),
+            (Some(p), Some(e)) => tokens.push(linear(p, e.clone()).unsqueeze_dim(1)),
             (Some(_), None) => {
                 return Err(ModelError::Input(
                     "the policy reads observation.environment_state, the batch has none".into(),
@@ -251,7 +249,7 @@ impl Act {
             }
         };
         Ok(ActOutput {
-            actions: self.action_head.forward(out),
+            actions: linear(&self.action_head, out),
             latent: latent_out,
         })
     }

@@ -7,6 +7,7 @@ use burn::nn::{Embedding, EmbeddingConfig, Linear, LinearConfig};
 use burn::tensor::{Bool, Device, Tensor};
 
 use crate::config::ActConfig;
+use crate::linear::linear;
 use crate::position::sinusoid_table;
 use crate::transformer::Encoder;
 
@@ -69,10 +70,10 @@ impl VaeEncoder {
                 .expand([b, 1, d]),
         ];
         if let (Some(proj), Some(s)) = (&self.robot_state_input_proj, state) {
-            tokens.push(proj.forward(s.clone()).unsqueeze_dim(1));
+            tokens.push(linear(proj, s.clone()).unsqueeze_dim(1));
         }
         let n_prefix = tokens.len();
-        tokens.push(self.action_input_proj.forward(action));
+        tokens.push(linear(&self.action_input_proj, action));
         let x = Tensor::cat(tokens, 1);
         // cls and state are never padding; the action tokens are where `action_is_pad` says.
         let prefix = Tensor::<2, Bool>::full([b, n_prefix], false, &device);
@@ -80,7 +81,7 @@ impl VaeEncoder {
         let pos = self.pos_enc.val();
         let out = self.encoder.forward(x, Some(&pos), Some(mask));
         let cls = out.narrow(1, 0, 1).squeeze_dim::<2>(1);
-        let params = self.latent_output_proj.forward(cls);
+        let params = linear(&self.latent_output_proj, cls);
         Latent {
             mu: params.clone().narrow(1, 0, self.latent_dim),
             log_sigma_x2: params.narrow(1, self.latent_dim, self.latent_dim),

@@ -16,6 +16,7 @@
 //! - [`weights`]: `model.safetensors` in LeRobot's names, both ways.
 
 pub mod act;
+pub mod attention;
 pub mod backbone;
 pub mod config;
 pub mod cpu_conv;
@@ -24,6 +25,7 @@ pub mod cpu_trunk;
 pub mod cvae;
 pub mod dropout;
 pub mod layer_norm;
+pub mod linear;
 pub mod loss;
 pub mod normalize;
 pub mod position;

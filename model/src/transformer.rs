@@ -10,10 +10,12 @@ use burn::tensor::activation::{gelu, quiet_softmax, relu, softmax};
 use burn::tensor::{Bool, Device, Tensor};
 
 use crate::ModelError;
+use crate::attention::attention;
 use crate::config::{ActConfig, Activation};
 use crate::cpu_linear::CpuLinear;
-use crate::dropout::dropout;
+use crate::dropout::{dropout, residual_dropout};
 use crate::layer_norm::layer_norm;
+use crate::linear::{linear, linear_relu};
 
 fn mha(c: &ActConfig, device: &Device) -> MultiHeadAttention {
     MultiHeadAttentionConfig::new(c.dim_model, c.n_heads)
@@ -44,7 +46,8 @@ impl CpuAttention {
 
 /// burn's `MultiHeadAttention::forward`, step for step, with the projections through the packed
 /// linears when there are some (inference on the CPU) and the attention weights' dropout through
-/// [`dropout`] (a no-op at inference).
+/// [`dropout`] (a no-op at inference); in training on the CPU the core after the projections is
+/// [`attention`], and the projections [`linear`].
 fn attend(
     mha: &MultiHeadAttention,
     cpu: Option<&CpuAttention>,
@@ -53,14 +56,18 @@ fn attend(
 ) -> Tensor<3> {
     let [b, s1, d] = query.dims();
     let s2 = key.dims()[1];
-    let project = |packed: Option<&CpuLinear>, linear: &Linear, x: Tensor<3>| match packed {
-        Some(p) => p.forward(linear, x),
-        None => linear.forward(x),
+    let project = |packed: Option<&CpuLinear>, l: &Linear, x: Tensor<3>| match packed {
+        Some(p) => p.forward(l, x),
+        None => linear(l, x),
     };
+    let q = project(cpu.map(|c| &c.query), &mha.query, query);
+    let k = project(cpu.map(|c| &c.key), &mha.key, key);
+    let v = project(cpu.map(|c| &c.value), &mha.value, value);
+    if let Some(context) = attention(mha, [&q, &k, &v], key_padding_mask.as_ref()) {
+        return project(cpu.map(|c| &c.output), &mha.output, context);
+    }
     let heads = |t: Tensor<3>, s: usize| t.reshape([b, s, mha.n_heads, mha.d_k]).swap_dims(1, 2);
-    let q = heads(project(cpu.map(|c| &c.query), &mha.query, query), s1);
-    let k = heads(project(cpu.map(|c| &c.key), &mha.key, key), s2);
-    let v = heads(project(cpu.map(|c| &c.value), &mha.value, value), s2);
+    let (q, k, v) = (heads(q, s1), heads(k, s2), heads(v, s2));
     let mut scores = q.matmul(k.transpose()).div_scalar((mha.d_k as f32).sqrt());
     if let Some(m) = key_padding_mask {
         scores = scores.mask_fill(m.reshape([b, 1, 1, s2]), mha.min_float);
@@ -115,18 +122,16 @@ impl FeedForward {
     }
 
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let h = match &self.cpu {
-            Some([l1, _]) => l1.forward(&self.linear1, x),
-            None => self.linear1.forward(x),
-        };
-        let h = match self.activation {
-            Activation::Gelu => gelu(h),
+        let h = match (&self.cpu, self.activation) {
+            (Some([l1, _]), Activation::Gelu) => gelu(l1.forward(&self.linear1, x)),
+            (None, Activation::Gelu) => gelu(linear(&self.linear1, x)),
             // Glu is refused by ActConfig::validate.
-            Activation::Relu | Activation::Glu => relu(h),
+            (Some([l1, _]), _) => relu(l1.forward(&self.linear1, x)),
+            (None, _) => linear_relu(&self.linear1, x),
         };
         match &self.cpu {
             Some([_, l2]) => l2.forward(&self.linear2, h),
-            None => self.linear2.forward(dropout(&self.dropout, h)),
+            None => linear(&self.linear2, dropout(&self.dropout, h)),
         }
     }
 }
@@ -187,14 +192,14 @@ impl EncoderLayer {
             [qk.clone(), qk, x],
             key_padding_mask,
         );
-        let x = skip + dropout(&self.dropout1, context);
+        let x = residual_dropout(skip, &self.dropout1, context);
         let (skip, x) = if self.pre_norm {
             (x.clone(), layer_norm(&self.norm2, x))
         } else {
             let x = layer_norm(&self.norm1, x);
             (x.clone(), x)
         };
-        let x = skip + dropout(&self.dropout2, self.ff.forward(x));
+        let x = residual_dropout(skip, &self.dropout2, self.ff.forward(x));
         if self.pre_norm {
             x
         } else {
@@ -299,11 +304,8 @@ impl DecoderLayer {
             x
         };
         let qk = with_pos(&x, Some(query_pos));
-        let x = skip
-            + dropout(
-                &self.dropout1,
-                attend(&self.self_attn, None, [qk.clone(), qk, x], None),
-            );
+        let context = attend(&self.self_attn, None, [qk.clone(), qk, x], None);
+        let x = residual_dropout(skip, &self.dropout1, context);
         if self.pre_norm {
             (x.clone(), layer_norm(&self.norm2, x))
         } else {
@@ -329,14 +331,14 @@ impl DecoderLayer {
             [q, k, memory.clone()],
             None,
         );
-        let x = skip + dropout(&self.dropout2, context);
+        let x = residual_dropout(skip, &self.dropout2, context);
         let (skip, x) = if self.pre_norm {
             (x.clone(), layer_norm(&self.norm3, x))
         } else {
             let x = layer_norm(&self.norm2, x);
             (x.clone(), x)
         };
-        let x = skip + dropout(&self.dropout3, self.ff.forward(x));
+        let x = residual_dropout(skip, &self.dropout3, self.ff.forward(x));
         if self.pre_norm {
             x
         } else {
