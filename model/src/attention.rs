@@ -32,19 +32,15 @@ use crate::linear::gemm_into;
 use crate::winograd::SharedOut;
 
 /// burn's `MultiHeadAttention` core from the projected `q` (`[B, S1, D]`), `k` and `v`
-/// (`[B, S2, D]`), fused on the Flex autodiff device (f32, plain softmax); `None` elsewhere,
-/// for burn's ops to run.
+/// (`[B, S2, D]`), fused on the Flex device (f32, plain softmax; at inference too, untracked);
+/// `None` elsewhere, for burn's ops to run.
 pub fn attention(
     mha: &MultiHeadAttention,
     [q, k, v]: [&Tensor<3>; 3],
     key_padding_mask: Option<&Tensor<2, Bool>>,
 ) -> Option<Tensor<3>> {
     let device = q.device();
-    if mha.quiet_softmax
-        || !device.is_autodiff()
-        || device.clone().inner() != Device::flex()
-        || q.dtype() != DType::F32
-    {
+    if mha.quiet_softmax || device.clone().inner() != Device::flex() || q.dtype() != DType::F32 {
         return None;
     }
     let [b, _, _] = q.dims();
@@ -53,7 +49,8 @@ pub fn attention(
         Some(m) => m.clone().float(),
         None => Tensor::<2>::zeros([b, s2], &device),
     };
-    let prob = if mha.dropout.training.is_enabled() {
+    // Dropout only in training, as [`crate::dropout::dropout`].
+    let prob = if mha.dropout.training.is_enabled() && device.is_autodiff() {
         mha.dropout.prob
     } else {
         0.0

@@ -6,7 +6,7 @@
 //! writes it again: for the encoder's 13 MB of feed-forward weights per layer that packing is
 //! most of the time. Here a few rows stream through the weights row by row instead (each weight
 //! read once, in an order packed for it, column blocks across rayon's threads); above
-//! [`STREAM_MAX_ROWS`] rows burn's own gemm does the work as usual.
+//! [`STREAM_MAX_ROWS`] rows a gemm does the work ([`crate::linear::linear`]).
 
 use burn::nn::Linear;
 use burn::tensor::{Tensor, TensorData};
@@ -14,7 +14,7 @@ use rayon::prelude::*;
 
 use crate::ModelError;
 
-/// Up to this many rows, stream through the weights; above, burn's Linear (a gemm).
+/// Up to this many rows, stream through the weights; above, a gemm.
 pub const STREAM_MAX_ROWS: usize = 16;
 
 /// Output columns one rayon task computes (a multiple of TILE_COLS).
@@ -63,15 +63,22 @@ impl CpuLinear {
     /// `x [B, S, d_in]` to `[B, S, d_out]`; the same function as `linear.forward(x)`, which it
     /// falls back to should `x` not be plain f32 data.
     pub fn forward(&self, linear: &Linear, x: Tensor<3>) -> Tensor<3> {
-        let [b, s, d] = x.dims();
-        if b * s > STREAM_MAX_ROWS || d != self.d_in {
-            return linear.forward(x);
+        if !self.streams(&x) {
+            return crate::linear::linear(linear, x);
         }
+        let [b, s, _] = x.dims();
         let Ok(data) = x.clone().into_data().convert::<f32>().try_into_vec::<f32>() else {
-            return linear.forward(x);
+            return crate::linear::linear(linear, x);
         };
         let out = self.stream(&data, b * s);
         Tensor::from_data(TensorData::new(out, [b, s, self.d_out]), &x.device())
+    }
+
+    /// Whether `x` streams (at most [`STREAM_MAX_ROWS`] rows of `d_in`); else a gemm
+    /// ([`crate::linear::linear`]) does the work.
+    pub fn streams(&self, x: &Tensor<3>) -> bool {
+        let [b, s, d] = x.dims();
+        b * s <= STREAM_MAX_ROWS && d == self.d_in
     }
 
     /// A few rows through the weights: each weight read once, the sums for a

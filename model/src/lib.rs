@@ -8,9 +8,10 @@
 //! - [`transformer`]: DETR-style encoder/decoder layers (position into queries and keys only);
 //!   [`cpu_linear`]: their linear layers for inference on the CPU.
 //! - [`cvae`]: the CVAE encoder (training only).
-//! - For training on the CPU: [`cpu_conv`], the backbone's convolutions and their gradients
-//!   (im2col + gemm, Winograd for 3x3 stride 1) as a burn backend extension; [`dropout`], masks
-//!   drawn by a counter hash in parallel.
+//! - For training on the CPU, burn backend extensions with their own backward: [`cpu_conv`],
+//!   the backbone's convolutions and their gradients (im2col + gemm, Winograd for 3x3 stride 1);
+//!   the transformer's [`linear`] layers, [`attention`] core and [`layer_norm`]s; [`dropout`],
+//!   masks hashed from a counter in parallel and applied as they are hashed.
 //! - [`act::Act`]: the whole network; [`loss::act_loss`]: masked L1 + KL.
 //! - [`normalize`]: LeRobot's feature normalization, for training and the runtime alike.
 //! - [`weights`]: `model.safetensors` in LeRobot's names, both ways.

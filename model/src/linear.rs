@@ -1,6 +1,7 @@
-//! Linear layers for training on the CPU, as a backend extension ([`TrainLinear`]): `x · W + b`,
-//! optionally followed by ReLU, forward and backward on the `gemm` crate with no serial pass over
-//! the output.
+//! Linear layers on the CPU, as a backend extension ([`TrainLinear`]): `x · W + b`, optionally
+//! followed by ReLU, forward and backward on the `gemm` crate with no serial pass over the
+//! output. Training runs every linear through it; inference every linear of more rows than
+//! [`crate::cpu_linear`] streams (the encoder's image tokens, the decoder's 100 queries).
 //!
 //! Through burn, a training step's linear is a tracked matmul and a tracked bias add, and
 //! burn-flex allocates every matmul output as `vec![0u8; n]` and then copies it into an aligned
@@ -38,8 +39,8 @@ const COLUMN_BLOCK: usize = 128;
 /// Products below `m · n · k` of this run on one thread (burn-flex's own threshold).
 const PARALLEL_FLOPS: usize = 192 * 192 * 192;
 
-/// `linear.forward(x)`, through [`TrainLinear`] on the Flex autodiff device (f32, with a bias);
-/// burn's otherwise.
+/// `linear.forward(x)`, through [`TrainLinear`] on the Flex device (f32, with a bias; untracked
+/// off autodiff); burn's otherwise.
 pub fn linear<const D: usize>(linear: &Linear, x: Tensor<D>) -> Tensor<D> {
     match fused_bias(linear, &x) {
         Some(bias) => fused(linear, bias, x, false),
@@ -61,8 +62,7 @@ fn fused_bias<'a, const D: usize>(
     x: &Tensor<D>,
 ) -> Option<&'a Param<Tensor<1>>> {
     let device = x.device();
-    let fuses =
-        device.is_autodiff() && device.clone().inner() == Device::flex() && x.dtype() == DType::F32;
+    let fuses = device.clone().inner() == Device::flex() && x.dtype() == DType::F32;
     linear.bias.as_ref().filter(|_| fuses)
 }
 

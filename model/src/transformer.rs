@@ -126,8 +126,8 @@ impl FeedForward {
             (Some([l1, _]), Activation::Gelu) => gelu(l1.forward(&self.linear1, x)),
             (None, Activation::Gelu) => gelu(linear(&self.linear1, x)),
             // Glu is refused by ActConfig::validate.
-            (Some([l1, _]), _) => relu(l1.forward(&self.linear1, x)),
-            (None, _) => linear_relu(&self.linear1, x),
+            (Some([l1, _]), _) if l1.streams(&x) => relu(l1.forward(&self.linear1, x)),
+            _ => linear_relu(&self.linear1, x),
         };
         match &self.cpu {
             Some([_, l2]) => l2.forward(&self.linear2, h),
