@@ -811,38 +811,17 @@ fn gemm(
     rhs: (&[f32], usize, usize),
     parallel: bool,
 ) {
-    let span = |rows: usize, cols: usize, cs: usize, rs: usize| {
-        (rows.max(1) - 1) * rs + (cols.max(1) - 1) * cs + 1
-    };
-    assert!(dst.0.len() >= span(m, n, 1, dst.1));
-    assert!(lhs.0.len() >= span(m, k, lhs.1, lhs.2));
-    assert!(rhs.0.len() >= span(k, n, rhs.1, rhs.2));
-    // SAFETY: the asserts above keep every index the strides reach inside the slices.
+    assert!(dst.0.len() >= (m.max(1) - 1) * dst.1 + n);
+    // SAFETY: the assert keeps the m x n block (rows dst.1 apart) inside the slice, which is
+    // initialized, so it may be read too; gemm_into checks the operands.
     unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.0.as_mut_ptr(),
-            1,
-            dst.1 as isize,
+        crate::linear::gemm_into(
+            [m, n, k],
+            (dst.0.as_mut_ptr(), dst.1),
             dst.2,
-            lhs.0.as_ptr(),
-            lhs.1 as isize,
-            lhs.2 as isize,
-            rhs.0.as_ptr(),
-            rhs.1 as isize,
-            rhs.2 as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            if parallel {
-                gemm::Parallelism::Rayon(rayon::current_num_threads())
-            } else {
-                gemm::Parallelism::None
-            },
+            lhs,
+            rhs,
+            parallel,
         );
     }
 }
