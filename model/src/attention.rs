@@ -6,7 +6,7 @@
 //! copy of q, k and v, and of the context back), two batched matmuls (each output zeroed and
 //! copied on one thread by burn-flex before the product), the scaling, the mask fill, the
 //! softmax (max, subtract, exp, sum, divide), the dropout's product; and their backward steps
-//! one by one. ACT attends 13 times a step (the VAE encoder's and the encoder's 4 layers, the
+//! one by one. ACT attends 10 times a step (the VAE encoder's and the encoder's 4 layers, the
 //! decoder's self- and cross-attention), up to `batch · 8 heads` maps of 102 x 102. Here a task
 //! is one (batch, head): it reads its head's columns of `q`, `k` and `v` in place (`[B, S, D]`,
 //! the head `h` at columns `h · d_k ..`), and writes its columns of the context straight into

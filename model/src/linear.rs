@@ -8,8 +8,8 @@
 //! buffer: a zeroing and a copy of the whole output on one thread before the product starts, then
 //! the bias add, then (in the feed-forward) a ReLU, each a further pass, and in the backward the
 //! same allocation for `dx` and `dW` and a single-threaded column sum for `db`. ACT's transformer
-//! runs 40 linears a step state-only (the VAE encoder's and the encoder's 4 layers of 6, the
-//! decoder's 10, the heads), over up to `batch · 102` rows: a state-only step's second thread
+//! runs 65 linears a step state-only (6 in each of the VAE encoder's and the encoder's 4 layers,
+//! 10 in the decoder layer, 7 input and output projections), over up to `batch · 102` rows: a state-only step's second thread
 //! sat idle through that work. Here the output is filled with the bias in parallel and the gemm
 //! adds the product to it; ReLU is one parallel pass while the rows are fresh; the gradients are
 //! written straight by the gemm into fresh buffers, and `db` is summed by column blocks, each
