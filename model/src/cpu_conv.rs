@@ -356,11 +356,11 @@ fn conv_bn_forward(
 /// output is > 0 or NaN), then times the batch norm's `scale` per channel, in one pass: in
 /// place when `grad` owns its buffer alone (a copy had made the stem's, 39 MB at 2 x 480x640,
 /// cost 27 ms).
-fn bn_backward(mut grad: FlexTensor, output: Option<&FlexTensor>, scale: &[f32]) -> FlexTensor {
+fn bn_backward(grad: FlexTensor, output: Option<&FlexTensor>, scale: &[f32]) -> FlexTensor {
     let shape = grad.layout().shape().to_vec();
     let (cout, p) = (shape[1], shape[2..].iter().product::<usize>());
     let output = output.map(f32s);
-    let apply = |g: &mut [f32]| {
+    in_place(grad, |g| {
         g.par_chunks_mut(p).enumerate().for_each(|(plane, gp)| {
             let s = scale[plane % cout];
             let out = output.as_ref().map(|o| &o[plane * p..][..p]);
@@ -369,16 +369,7 @@ fn bn_backward(mut grad: FlexTensor, output: Option<&FlexTensor>, scale: &[f32])
                 *v = if kept { *v } else { 0.0 } * s;
             }
         })
-    };
-    if let (Some((start, end)), DType::F32) = (grad.layout().contiguous_offsets(), grad.dtype())
-        && let Some(storage) = grad.try_storage_mut::<f32>()
-    {
-        apply(&mut storage[start..end]);
-        return grad;
-    }
-    let mut g = f32s(&grad).into_owned();
-    apply(&mut g);
-    tensor(g, [shape[0], shape[1], shape[2], shape[3]])
+    })
 }
 
 impl TrainConv for Flex {
@@ -795,6 +786,20 @@ pub(crate) fn f32s(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
                 .expect("act_conv2d is only called on f32 tensors"),
         ),
     }
+}
+
+/// `t`'s values changed by `apply`: in its own buffer when no other tensor holds it (a copy of
+/// a large gradient costs tens of ms), else in a copy.
+pub(crate) fn in_place(mut t: FlexTensor, apply: impl FnOnce(&mut [f32])) -> FlexTensor {
+    if let (Some((start, end)), DType::F32) = (t.layout().contiguous_offsets(), t.dtype())
+        && let Some(storage) = t.try_storage_mut::<f32>()
+    {
+        apply(&mut storage[start..end]);
+        return t;
+    }
+    let mut v = f32s(&t).into_owned();
+    apply(&mut v);
+    FlexTensor::from_data(TensorData::new(v, t.shape()))
 }
 
 pub(crate) fn tensor<const D: usize>(values: Vec<f32>, shape: [usize; D]) -> FlexTensor {

@@ -25,12 +25,12 @@ use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{Autodiff, Backend, Flex, TensorMetadata, backend_extension};
+use burn::backend::{Autodiff, Backend, Flex, backend_extension};
 use burn::nn::Dropout;
-use burn::tensor::{DType, Device, Distribution, Int, Tensor, TensorData};
+use burn::tensor::{DType, Device, Distribution, Int, Tensor};
 use rayon::prelude::*;
 
-use crate::cpu_conv::f32s;
+use crate::cpu_conv::{f32s, in_place};
 
 /// Elements per parallel task: large enough that a task outweighs its scheduling. Even, so that
 /// a task's elements pair up as the hash's do.
@@ -239,20 +239,6 @@ pub trait TrainDropout: Backend {
     fn act_dropout_grad(grad: FloatTensor<Self>, prob: f64, seed: u64) -> FloatTensor<Self>;
 }
 
-/// `t`'s values, changed by `apply`, in its own buffer when no other tensor holds it, else in a
-/// copy.
-fn in_place(mut t: FlexTensor, apply: impl FnOnce(&mut [f32])) -> FlexTensor {
-    if let (Some((start, end)), DType::F32) = (t.layout().contiguous_offsets(), t.dtype())
-        && let Some(storage) = t.try_storage_mut::<f32>()
-    {
-        apply(&mut storage[start..end]);
-        return t;
-    }
-    let mut v = f32s(&t).into_owned();
-    apply(&mut v);
-    FlexTensor::from_data(TensorData::new(v, t.shape()))
-}
-
 impl TrainDropout for Flex {
     fn act_dropout(x: FlexTensor, prob: f64, seed: u64) -> FlexTensor {
         let mask = Mask::new(prob, seed);
@@ -431,7 +417,9 @@ mod tests {
         let xv: Vec<f32> = (0..n).map(|i| (i % 17) as f32 * 0.25 - 2.0).collect();
         let sv: Vec<f32> = (0..n).map(|i| (i % 11) as f32 * 0.5 - 1.0).collect();
         let wv: Vec<f32> = (0..n).map(|i| (i % 5) as f32 - 2.5).collect();
-        let t = |v: &Vec<f32>| Tensor::<3>::from_data(TensorData::new(v.clone(), dims), &device);
+        let t = |v: &Vec<f32>| {
+            Tensor::<3>::from_data(burn::tensor::TensorData::new(v.clone(), dims), &device)
+        };
         let product: Vec<f32> = xv.iter().zip(&mask).map(|(x, m)| x * m).collect();
         let residual: Vec<f32> = sv.iter().zip(&product).map(|(s, p)| s + p).collect();
         let w_masked: Vec<f32> = wv.iter().zip(&mask).map(|(w, m)| w * m).collect();

@@ -28,7 +28,7 @@ use burn::tensor::activation::relu;
 use burn::tensor::{DType, Device, Tensor, TensorData};
 use rayon::prelude::*;
 
-use crate::cpu_conv::f32s;
+use crate::cpu_conv::{f32s, in_place};
 
 /// Rows per parallel task of the elementwise passes.
 const ROW_BLOCK: usize = 64;
@@ -240,26 +240,16 @@ impl TrainLinear for Flex {
 
     fn act_relu_grad(grad: FlexTensor, y: FlexTensor) -> FlexTensor {
         let ys = f32s(&y);
-        let mask = |g: &mut [f32]| {
+        in_place(grad, |g| {
             g.par_chunks_mut(ROW_BLOCK * 512)
                 .zip(ys.par_chunks(ROW_BLOCK * 512))
                 .for_each(|(g, y)| {
+                    // burn-flex's relu_backward: kept where the output is > 0 or NaN.
                     for (g, y) in g.iter_mut().zip(y) {
-                        *g = if *y > 0.0 { *g } else { 0.0 };
+                        *g = if *y > 0.0 || y.is_nan() { *g } else { 0.0 };
                     }
                 });
-        };
-        // In place when the gradient's buffer is this op's alone.
-        let mut grad = grad;
-        if let (Some((start, end)), DType::F32) = (grad.layout().contiguous_offsets(), grad.dtype())
-            && let Some(storage) = grad.try_storage_mut::<f32>()
-        {
-            mask(&mut storage[start..end]);
-            return grad;
-        }
-        let mut g = f32s(&grad).into_owned();
-        mask(&mut g);
-        tensor(g, grad.shape().to_vec())
+        })
     }
 
     fn act_linear_input_grad(weight: FlexTensor, grad: FlexTensor) -> FlexTensor {
