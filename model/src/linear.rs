@@ -393,7 +393,7 @@ mod tests {
     #[test]
     fn matches_burns_linear_and_its_gradients() {
         let device = Device::flex().autodiff();
-        for (b, s, d_in, d_out) in [(3, 45, 40, 300), (2, 70, 200, 190), (1, 3, 5, 7)] {
+        for (b, s, d_in, d_out) in [(3, 45, 40, 300), (2, 100, 256, 320), (1, 3, 5, 7)] {
             for fuse_relu in [false, true] {
                 let mut l = LinearConfig::new(d_in, d_out).init(&device);
                 let wv: Vec<f32> = (0..d_in * d_out)
