@@ -153,28 +153,33 @@ impl TrainAttention for Flex {
         let scale = (n.dk as f32).sqrt();
         let mask = Mask::new(heads.prob, heads.seed);
         let map = n.s1 * n.s2;
-        let mut weights = vec![0f32; n.b * n.h * map];
+        // Both outputs uninitialized until their gemms write them: zeroing the weights first
+        // would be a serial pass (23 MB per call for the encoder at 480x640).
+        let n_weights = n.b * n.h * map;
+        let mut weights: Vec<f32> = Vec::with_capacity(n_weights);
         let len = n.b * n.s1 * n.d;
         let mut context = Vec::with_capacity(len);
         let out = SharedOut(context.as_mut_ptr());
-        weights
+        weights.spare_capacity_mut()[..n_weights]
             .par_chunks_mut(map)
             .enumerate()
             .for_each_init(Vec::new, |dropped, (task, p)| {
                 let (b, h) = (task / n.h, task % n.h);
                 let out = &out;
                 // Scores: q_bh · k_bhᵀ (k_bhᵀ element (j, t) at t·D + j), into the task's map.
-                // SAFETY: p is the S1 x S2 map.
-                unsafe {
+                // SAFETY: p is the task's S1 x S2 map; without read_dst the gemm writes every
+                // element of it and reads none, so it is initialized after, and viewed as floats.
+                let p = unsafe {
                     gemm_into(
                         [n.s1, n.s2, n.dk],
-                        (p.as_mut_ptr(), n.s2),
+                        (p.as_mut_ptr().cast::<f32>(), n.s2),
                         false,
                         (&qs[n.head(n.s1, b, h)..], 1, n.d),
                         (&ks[n.head(n.s2, b, h)..], n.d, 1),
                         false,
                     );
-                }
+                    &mut *(p as *mut [std::mem::MaybeUninit<f32>] as *mut [f32])
+                };
                 let pad = &pad[b * n.s2..][..n.s2];
                 for row in p.chunks_exact_mut(n.s2) {
                     softmax_row(row, scale, pad, heads.min_float as f32);
@@ -203,9 +208,12 @@ impl TrainAttention for Flex {
                     );
                 }
             });
-        // SAFETY: the tasks' blocks together are all of `[B, S1, D]`, each written by a gemm
-        // that reads nothing.
-        unsafe { context.set_len(len) };
+        // SAFETY: the tasks' blocks together are all of `[B, S1, D]` and of the weights, each
+        // written by a gemm that reads nothing.
+        unsafe {
+            context.set_len(len);
+            weights.set_len(n_weights);
+        }
         (
             tensor(context, vec![n.b, n.s1, n.d]),
             tensor(weights, vec![n.b, n.h, n.s1, n.s2]),
@@ -235,14 +243,14 @@ impl TrainAttention for Flex {
         );
         let outs = [&mut dq, &mut dk, &mut dv].map(|o| SharedOut(o.as_mut_ptr()));
         (0..n.b * n.h).into_par_iter().for_each_init(
-            || (vec![0f32; map], vec![0f32; map]),
-            |(m, ds), task| {
+            || (vec![0f32; map], vec![0f32; map], vec![0f32; map]),
+            |(m, pm, ds), task| {
                 let (b, h) = (task / n.h, task % n.h);
                 let [oq, ok, ov] = &outs;
                 let p = &ps[task * map..][..map];
                 let (at1, at2) = (n.head(n.s1, b, h), n.head(n.s2, b, h));
                 let dy = &dy[at1..];
-                // m: the mask, then the dropped weights p · m.
+                // m: the mask (hashed once for both of its uses), pm: the dropped weights p · m.
                 if heads.prob > 0.0 {
                     mask.fill(task * map, m);
                 } else {
@@ -260,8 +268,8 @@ impl TrainAttention for Flex {
                         false,
                     );
                 }
-                for (mi, pi) in m.iter_mut().zip(p) {
-                    *mi *= pi;
+                for ((o, mi), pi) in pm.iter_mut().zip(m.iter()).zip(p) {
+                    *o = mi * pi;
                 }
                 // dv_bh = (p · m)ᵀ · dy_bh.
                 // SAFETY: rows 0..S2 of columns h·d_k.. of batch b of dv: inside its
@@ -271,18 +279,13 @@ impl TrainAttention for Flex {
                         [n.s2, n.dk, n.s1],
                         ({ ov }.0.add(at2), n.d),
                         false,
-                        (m, n.s2, 1),
+                        (pm, n.s2, 1),
                         (dy, 1, n.d),
                         false,
                     );
                 }
                 // Back through the dropout and the softmax, the mask fill and the scale:
                 // ds = p ∘ (g - Σ g ∘ p) / √d_k with g = ds ∘ mask, 0 at padded keys.
-                if heads.prob > 0.0 {
-                    mask.fill(task * map, m);
-                } else {
-                    m.fill(1.0);
-                }
                 let pad = &pad[b * n.s2..][..n.s2];
                 for ((dsr, pr), mr) in ds
                     .chunks_exact_mut(n.s2)
