@@ -20,12 +20,21 @@ use rayon::prelude::*;
 const LANES: usize = 16;
 type Lanes = [f32; LANES];
 
-/// Transformed input floats a block of tiles aims at (1 MiB).
-const BLOCK_FLOATS: usize = 256 * 1024;
+/// The floats a block of tiles on one core aims at, transformed inputs and products together
+/// (512 KiB, beside the weights in a 2 MiB L2).
+const BLOCK_FLOATS: usize = 128 * 1024;
 
 /// The fewest tiles in a block: each of the block's gemms packs a `cin x cout` weight matrix,
 /// which this many rows of products repay.
-const MIN_BLOCK_TILES: usize = 128;
+const MIN_BLOCK_TILES: usize = 32;
+
+/// Transformed weights up to this size (2 MiB) let each core run whole blocks: it reads all
+/// of them for each block. Larger ones (layer3's and layer4's, 9.4 and 16.8 MB) are split by
+/// point across the threads instead, one block for the whole map. Measured with
+/// `cargo run -p act-model --example time_conv3x3`: at 64 channels blocks per core took
+/// 3.3-3.9 ms against 6.2 split; at 128 they were even (3.2-3.3); at 256 and 512 they lost
+/// (3.1-3.4 against 2.1-2.5, and 3.7 against 3.2).
+const SMALL_WEIGHTS_FLOATS: usize = 512 * 1024;
 
 /// Whether a 3x3 stride-1 convolution with these channel counts can take this path.
 pub fn supports(cin: usize, cout: usize) -> bool {
@@ -153,30 +162,30 @@ fn lanes(f: impl Fn(usize) -> f32) -> Lanes {
     l
 }
 
-/// A 2D transform `T x Tt` of an `N x N` tile by a 1D transform `t` to `K` values: the
-/// columns first, then the rows.
+/// `LANES` floats of `x` from `at`.
 #[inline(always)]
-fn transform_2d<const N: usize, const K: usize>(
-    x: &[[Lanes; N]; N],
-    t: impl Fn(&[Lanes; N]) -> [Lanes; K],
-) -> [[Lanes; K]; K] {
-    // t applied to column j gives column j of `T x`, held here transposed: cols[j][i].
-    let mut cols = [[[0f32; LANES]; K]; N];
-    let mut line = [[0f32; LANES]; N];
-    for (j, c) in cols.iter_mut().enumerate() {
-        for (l, r) in line.iter_mut().zip(x) {
-            *l = r[j];
-        }
-        *c = t(&line);
+fn load(x: &[f32], at: usize) -> Lanes {
+    let mut l = [0f32; LANES];
+    l.copy_from_slice(&x[at..at + LANES]);
+    l
+}
+
+thread_local! {
+    /// Each thread's block buffers, kept between calls (and grown, never shrunk).
+    static SCRATCH: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
+}
+
+/// `f` on `len` floats of this thread's scratch. The buffer is taken out of the thread-local
+/// while `f` runs, so a call nested on the same thread (rayon runs other tasks while it waits)
+/// gets a buffer of its own. The contents are whatever an earlier call left.
+fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    let mut buf = SCRATCH.take();
+    if buf.len() < len {
+        buf.resize(len, 0.0);
     }
-    let mut out = [[[0f32; LANES]; K]; K];
-    for (i, o) in out.iter_mut().enumerate() {
-        for (l, c) in line.iter_mut().zip(&cols) {
-            *l = c[i];
-        }
-        *o = t(&line);
-    }
-    out
+    let r = f(&mut buf[..len]);
+    SCRATCH.set(buf);
+    r
 }
 
 /// A tile size: which of the two transforms.
@@ -289,175 +298,197 @@ impl Conv<'_> {
         }
     }
 
-    /// Blocks of whole tile rows, in three passes each: the input transform by tile rows into
-    /// `v` (`[tiles][N²][cin]`), one gemm per point over the block's tiles into `m`
-    /// (`[N²][tiles][cout]`), and the output transform with the epilogue by tile rows. Each pass
-    /// is split across rayon's threads, and so are the blocks.
+    /// Blocks of whole tile rows, each in three passes: the input transform into `v`
+    /// (`[tiles][N²][cin]`), one gemm per point into `m` (`[tiles][N²][cout]`), and the output
+    /// transform with the epilogue. Both buffers hold a tile's values together, so the transforms
+    /// read and write each tile in one run, and a block's two buffers stay in the L2 cache of the
+    /// core that fills and drains them.
     ///
-    /// A gemm packs its transformed weight matrix on every call, so a block holds at least
-    /// [`MIN_BLOCK_TILES`] tiles (the deep layers' maps are one block); beyond that, about
-    /// [`BLOCK_FLOATS`] of transformed input, to stay in L2 on the wide maps.
+    /// Where a map has enough tile rows, each block is one rayon task and runs its passes on
+    /// one core (its gemms single-threaded). The deep layers' maps are a few tile rows of many
+    /// channels: there one block holds the whole map, and each pass is split across the
+    /// threads (the gemms by point, each thread packing only its points' weights).
     fn run_tiles<const M: usize, const N: usize, T: Transform<M, N>>(
         &self,
         x: &[f32],
         residual: Option<&[f32]>,
         out: &mut [f32],
     ) {
-        let (w, cin, cout) = (self.w, self.cin, self.cout);
-        let tw = w.div_ceil(M);
-        let points = N * N;
-        let block_tiles = (BLOCK_FLOATS / (points * cin)).max(MIN_BLOCK_TILES);
-        let block_rows = block_tiles.div_ceil(tw);
-        // What the patches read off the map (the padding).
+        let (h, w, cin, cout) = (self.h, self.w, self.cin, self.cout);
+        let (th, tw) = (h.div_ceil(M), w.div_ceil(M));
+        let per_tile = N * N * (cin + cout);
+        let threads = rayon::current_num_threads().max(1);
+        // Tile rows whose buffers fit BLOCK_FLOATS, but at least MIN_BLOCK_TILES tiles.
+        let rows = (BLOCK_FLOATS / (per_tile * tw))
+            .max(MIN_BLOCK_TILES.div_ceil(tw))
+            .max(1);
         let zeros = vec![0f32; cin];
-        out.par_chunks_mut(block_rows * M * w * cout)
-            .enumerate()
-            .for_each_init(
-                || (Vec::new(), Vec::new()),
-                |(v, m), (blk, dst)| {
-                    let ty0 = blk * block_rows;
-                    let tiles = (dst.len() / (w * cout)).div_ceil(M) * tw;
-                    v.resize(tiles * points * cin, 0.0);
-                    m.resize(points * tiles * cout, 0.0);
-                    v.par_chunks_mut(tw * points * cin)
-                        .enumerate()
-                        .for_each(|(r, row)| {
-                            wide(|| self.input_transform::<M, N, T>(x, &zeros, ty0 + r, row))
-                        });
-                    m.par_chunks_mut(tiles * cout)
-                        .enumerate()
-                        .for_each(|(p, dm)| {
-                            let lhs = &v[p * cin..];
-                            let rhs = &self.weights.u[p * cin * cout..(p + 1) * cin * cout];
-                            // SAFETY: dm is tiles x cout row-major; lhs is tiles x cin with rows
-                            // points * cin apart (the last row ends inside v); rhs is cin x cout
-                            // row-major.
-                            unsafe {
-                                gemm::gemm(
-                                    tiles,
-                                    cout,
-                                    cin,
-                                    dm.as_mut_ptr(),
-                                    1,
-                                    cout as isize,
-                                    false,
-                                    lhs.as_ptr(),
-                                    1,
-                                    (points * cin) as isize,
-                                    rhs.as_ptr(),
-                                    1,
-                                    cout as isize,
-                                    0.0,
-                                    1.0,
-                                    false,
-                                    false,
-                                    false,
-                                    gemm::Parallelism::None,
-                                );
-                            }
-                        });
-                    let res = residual.map(|r| &r[ty0 * M * w * cout..][..dst.len()]);
-                    dst.par_chunks_mut(M * w * cout)
-                        .enumerate()
-                        .for_each(|(r, d)| {
-                            let res = res.map(|res| &res[r * M * w * cout..][..d.len()]);
-                            wide(|| self.output_transform::<M, N, T>(m, tiles, r, res, d));
-                        });
-                },
-            );
+        let small_weights = N * N * cin * cout <= SMALL_WEIGHTS_FLOATS;
+        if small_weights && rows * threads <= th {
+            // Equal blocks, as many as the map allows at that size.
+            let blocks = th.div_ceil(rows);
+            let rows = th.div_ceil(blocks);
+            out.par_chunks_mut(rows * M * w * cout)
+                .enumerate()
+                .for_each(|(b, dst)| {
+                    let res = residual.map(|r| &r[b * rows * M * w * cout..][..dst.len()]);
+                    with_scratch(rows * tw * per_tile, |scratch| {
+                        wide(|| {
+                            self.block::<M, N, T>(x, &zeros, b * rows, res, dst, scratch, false)
+                        })
+                    });
+                });
+        } else {
+            with_scratch(th * tw * per_tile, |scratch| {
+                self.block::<M, N, T>(x, &zeros, 0, residual, out, scratch, true)
+            });
+        }
     }
 
-    /// `V = Bt d B` for the tiles of tile row `ty`, into `v` (`[tw][N²][cin]`).
+    /// The three passes for the tile rows from `ty0` that output rows `dst` hold (`residual`:
+    /// the same rows of the residual), in order on this thread, or each split across the
+    /// threads when `parallel`.
+    #[allow(clippy::too_many_arguments)]
     #[inline(always)]
-    fn input_transform<const M: usize, const N: usize, T: Transform<M, N>>(
+    fn block<const M: usize, const N: usize, T: Transform<M, N>>(
+        &self,
+        x: &[f32],
+        zeros: &[f32],
+        ty0: usize,
+        residual: Option<&[f32]>,
+        dst: &mut [f32],
+        scratch: &mut [f32],
+        parallel: bool,
+    ) {
+        let (w, cin, cout) = (self.w, self.cin, self.cout);
+        let points = N * N;
+        let tw = w.div_ceil(M);
+        let rows = (dst.len() / (w * cout)).div_ceil(M);
+        let tiles = rows * tw;
+        let (v, m) = scratch.split_at_mut(tiles * points * cin);
+        let m = &mut m[..tiles * points * cout];
+        let input = |r: usize, row: &mut [f32]| {
+            for (tx, vt) in row.chunks_exact_mut(points * cin).enumerate() {
+                self.input_tile::<M, N, T>(x, zeros, ty0 + r, tx, vt);
+            }
+        };
+        let gemm = |p: usize, v: &[f32], m: SharedOut| {
+            // SAFETY: m holds tiles x points x cout floats, and point p's product is row t's
+            // cout floats from t * points * cout + p * cout: inside m, apart from every other
+            // point's.
+            unsafe {
+                crate::linear::gemm_into(
+                    [tiles, cout, cin],
+                    ({ m }.0.add(p * cout), points * cout),
+                    false,
+                    (&v[p * cin..], 1, points * cin),
+                    (&self.weights.u[p * cin * cout..][..cin * cout], 1, cout),
+                    false,
+                );
+            }
+        };
+        let output = |m: &[f32], r: usize, d: &mut [f32]| {
+            let res = residual.map(|res| &res[r * M * w * cout..][..d.len()]);
+            for tx in 0..tw {
+                let mt = &m[(r * tw + tx) * points * cout..][..points * cout];
+                self.output_tile::<M, N, T>(mt, tx, res, d);
+            }
+        };
+        let mp = SharedOut(m.as_mut_ptr());
+        if parallel {
+            v.par_chunks_mut(tw * points * cin)
+                .enumerate()
+                .for_each(|(r, row)| wide(|| input(r, row)));
+            (0..points).into_par_iter().for_each(|p| gemm(p, v, mp));
+            let m = &*m;
+            dst.par_chunks_mut(M * w * cout)
+                .enumerate()
+                .for_each(|(r, d)| wide(|| output(m, r, d)));
+        } else {
+            for (r, row) in v.chunks_mut(tw * points * cin).enumerate() {
+                input(r, row);
+            }
+            for p in 0..points {
+                gemm(p, v, mp);
+            }
+            for (r, d) in dst.chunks_mut(M * w * cout).enumerate() {
+                output(m, r, d);
+            }
+        }
+    }
+
+    /// `V = Bt d B` for tile `(ty, tx)` into `vt` (`[N²][cin]`): each patch row transformed,
+    /// then each column of those.
+    #[inline(always)]
+    fn input_tile<const M: usize, const N: usize, T: Transform<M, N>>(
         &self,
         x: &[f32],
         zeros: &[f32],
         ty: usize,
-        v: &mut [f32],
+        tx: usize,
+        vt: &mut [f32],
     ) {
         let (h, w, cin) = (self.h, self.w, self.cin);
-        for (tx, vt) in v.chunks_exact_mut(N * N * cin).enumerate() {
-            // The N x N input patch: slices of cin channels (zeros off the map, the padding).
-            let px = |i: usize, j: usize| -> &[f32] {
-                let (y, xx) = ((M * ty + i) as isize - 1, (M * tx + j) as isize - 1);
-                if y < 0 || xx < 0 || y >= h as isize || xx >= w as isize {
-                    zeros
-                } else {
-                    &x[(y as usize * w + xx as usize) * cin..][..cin]
-                }
-            };
-            let mut d = [[zeros; N]; N];
-            for (i, dr) in d.iter_mut().enumerate() {
-                for (j, dv) in dr.iter_mut().enumerate() {
-                    *dv = px(i, j);
+        // The N x N input patch: slices of cin channels (zeros off the map, the padding).
+        let mut d = [[zeros; N]; N];
+        for (i, dr) in d.iter_mut().enumerate() {
+            let y = (M * ty + i) as isize - 1;
+            for (j, dv) in dr.iter_mut().enumerate() {
+                let xx = (M * tx + j) as isize - 1;
+                if y >= 0 && xx >= 0 && (y as usize) < h && (xx as usize) < w {
+                    *dv = &x[(y as usize * w + xx as usize) * cin..][..cin];
                 }
             }
-            let mut e = [[[0f32; LANES]; N]; N];
-            for c0 in (0..cin).step_by(LANES) {
-                for (er, dr) in e.iter_mut().zip(&d) {
-                    for (ev, dv) in er.iter_mut().zip(dr) {
-                        ev.copy_from_slice(&dv[c0..c0 + LANES]);
-                    }
-                }
-                let tv = transform_2d(&e, T::input);
-                for (p, val) in tv.iter().flatten().enumerate() {
-                    vt[p * cin + c0..][..LANES].copy_from_slice(val);
+        }
+        for c0 in (0..cin).step_by(LANES) {
+            // (from_fn, not a zeroed array filled in: that was a memset per step.)
+            let r: [[Lanes; N]; N] =
+                std::array::from_fn(|i| T::input(&std::array::from_fn(|j| load(d[i][j], c0))));
+            for k in 0..N {
+                let col = T::input(&std::array::from_fn(|i| r[i][k]));
+                for (i, c) in col.iter().enumerate() {
+                    vt[(i * N + k) * cin + c0..][..LANES].copy_from_slice(c);
                 }
             }
         }
     }
 
-    /// `Y = At M A` plus bias, residual and ReLU for tile row `ty`, into its output rows `dst`
-    /// (`M` rows, fewer at the bottom edge).
+    /// `Y = At m A` plus bias, residual and ReLU for tile column `tx` of one tile row, from its
+    /// products `mt` (`[N²][cout]`) into the row's output rows `dst` (`M` rows, fewer at the
+    /// bottom edge; `residual` the same rows).
     #[inline(always)]
-    fn output_transform<const M: usize, const N: usize, T: Transform<M, N>>(
+    fn output_tile<const M: usize, const N: usize, T: Transform<M, N>>(
         &self,
-        m: &[f32],
-        tiles: usize,
-        ty: usize,
+        mt: &[f32],
+        tx: usize,
         residual: Option<&[f32]>,
         dst: &mut [f32],
     ) {
         let (w, cout) = (self.w, self.cout);
-        let (rows, tw) = (dst.len() / (w * cout), w.div_ceil(M));
-        for tx in 0..tw {
-            let t = ty * tw + tx;
-            for c0 in (0..cout).step_by(LANES) {
-                let mut e = [[[0f32; LANES]; N]; N];
-                for (p, ev) in e.iter_mut().flatten().enumerate() {
-                    ev.copy_from_slice(&m[(p * tiles + t) * cout + c0..][..LANES]);
-                }
-                let y = transform_2d(&e, T::output);
-                let bias = &self.bias[c0..c0 + LANES];
-                for (oy, yr) in y.iter().enumerate().take(rows) {
-                    for (j, yv) in yr.iter().enumerate() {
-                        let ox = M * tx + j;
-                        if ox >= w {
-                            break;
-                        }
-                        let at = (oy * w + ox) * cout + c0;
-                        let o = &mut dst[at..at + LANES];
-                        match residual {
-                            Some(r) => {
-                                for (((v, y), b), r) in
-                                    o.iter_mut().zip(yv).zip(bias).zip(&r[at..at + LANES])
-                                {
-                                    *v = y + b + r;
-                                }
-                            }
-                            None => {
-                                for ((v, y), b) in o.iter_mut().zip(yv).zip(bias) {
-                                    *v = y + b;
-                                }
-                            }
-                        }
-                        if self.relu {
-                            for v in o.iter_mut() {
-                                *v = v.max(0.0);
-                            }
-                        }
+        let rows = dst.len() / (w * cout);
+        for c0 in (0..cout).step_by(LANES) {
+            let r: [[Lanes; M]; N] = std::array::from_fn(|i| {
+                T::output(&std::array::from_fn(|j| {
+                    load(&mt[(i * N + j) * cout..], c0)
+                }))
+            });
+            let bias = load(self.bias, c0);
+            // Column b of the row transforms (r is indexed across its rows, hence the range).
+            #[allow(clippy::needless_range_loop)]
+            for b in 0..M.min(w - M * tx) {
+                let ox = M * tx + b;
+                let col = T::output(&std::array::from_fn(|i| r[i][b]));
+                for (a, y) in col.iter().enumerate().take(rows) {
+                    let at = (a * w + ox) * cout + c0;
+                    let mut o = lanes(|q| y[q] + bias[q]);
+                    if let Some(res) = residual {
+                        let rv = load(res, at);
+                        o = lanes(|q| o[q] + rv[q]);
                     }
+                    if self.relu {
+                        o = lanes(|q| o[q].max(0.0));
+                    }
+                    dst[at..at + LANES].copy_from_slice(&o);
                 }
             }
         }
