@@ -17,8 +17,9 @@ use crate::ModelError;
 /// Up to this many rows, stream through the weights; above, a gemm.
 pub const STREAM_MAX_ROWS: usize = 16;
 
-/// Output columns one rayon task computes (a multiple of TILE_COLS).
-const COLUMN_BLOCK: usize = 8 * TILE_COLS;
+/// Output columns one rayon task computes (a multiple of TILE_COLS): 8 tasks for the 512
+/// columns of an attention projection, so a core slowed by another process hands work over.
+const COLUMN_BLOCK: usize = 4 * TILE_COLS;
 
 /// A burn `Linear` (`y = x W + b`, `W` stored `[d_in, d_out]`) with its weights packed for
 /// streaming: column panels of `TILE_COLS`, each `d_in x TILE_COLS` contiguous (the last padded
@@ -81,35 +82,37 @@ impl CpuLinear {
         b * s <= STREAM_MAX_ROWS && d == self.d_in
     }
 
-    /// A few rows through the weights: each weight read once, the sums for a
-    /// `TILE_ROWS x TILE_COLS` tile of the output held in registers over the whole of `d_in`.
+    /// A few rows (up to [`STREAM_MAX_ROWS`]) through the weights in one pass: each weight read
+    /// once, the sums for every row and `TILE_COLS` columns held in registers over the whole of
+    /// `d_in`. (Groups of 4 rows, each reading a panel again, left the memory idle while the
+    /// later groups ran: 14 rows took twice as long as 3. Streaming the decoder's 100 queries
+    /// in groups of 16 was slower than the gemm: 6.1-7.9 ms against 5.3-6.7 for the decoder.)
     fn stream(&self, x: &[f32], rows: usize) -> Vec<f32> {
         let (k, n) = (self.d_in, self.d_out);
-        // Rows in groups of TILE_ROWS, the last one padded with zero rows.
-        let groups = rows.div_ceil(TILE_ROWS);
-        let mut xp = vec![0f32; groups * TILE_ROWS * k];
-        xp[..rows * k].copy_from_slice(&x[..rows * k]);
-        let tile = tile_fn();
+        assert!(rows <= STREAM_MAX_ROWS, "cpu_linear: {rows} rows to stream");
+        // The rows transposed, `[k][rows]`: a step of the kernel reads one run of them.
+        let mut xt = vec![0f32; k * rows];
+        for (r, xr) in x.chunks_exact(k).take(rows).enumerate() {
+            for (kk, v) in xr.iter().enumerate() {
+                xt[kk * rows + r] = *v;
+            }
+        }
+        let tile = tile_fn(rows);
         let blocks: Vec<(usize, Vec<f32>)> = (0..n.div_ceil(COLUMN_BLOCK))
             .into_par_iter()
             .map(|blk| {
                 let (c0, c1) = (blk * COLUMN_BLOCK, ((blk + 1) * COLUMN_BLOCK).min(n));
                 let width = c1 - c0;
                 let mut acc = vec![0f32; rows * width];
-                // Panel outer, row groups inner: a panel stays in L2 while every group reads it.
                 for c in (c0..c1).step_by(TILE_COLS) {
                     let cols = (c1 - c).min(TILE_COLS);
                     let p = c / TILE_COLS;
                     let panel = &self.panels[p * k * TILE_COLS..(p + 1) * k * TILE_COLS];
-                    for g in 0..groups {
-                        let xg = &xp[g * TILE_ROWS * k..(g + 1) * TILE_ROWS * k];
-                        // SAFETY: tile_fn picked a kernel this CPU supports.
-                        let t = unsafe { tile(xg, k, panel) };
-                        let valid = (rows - g * TILE_ROWS).min(TILE_ROWS);
-                        for (r, tr) in t.iter().enumerate().take(valid) {
-                            let at = (g * TILE_ROWS + r) * width + (c - c0);
-                            acc[at..at + cols].copy_from_slice(&tr[..cols]);
-                        }
+                    // SAFETY: tile_fn picked a kernel this CPU supports, for these rows.
+                    let t = unsafe { tile(&xt, panel) };
+                    for (r, tr) in t.iter().enumerate().take(rows) {
+                        let at = r * width + (c - c0);
+                        acc[at..at + cols].copy_from_slice(&tr[..cols]);
                     }
                 }
                 (c0, acc)
@@ -133,58 +136,93 @@ impl CpuLinear {
     }
 }
 
-/// Rows and columns of one output tile of the streaming kernel: 4 x 32 floats, 8 AVX-512
-/// registers of sums.
-const TILE_ROWS: usize = 4;
-const TILE_COLS: usize = 32;
-type Tile = [[f32; TILE_COLS]; TILE_ROWS];
-type TileFn = unsafe fn(&[f32], usize, &[f32]) -> Tile;
+/// Columns of one output tile of the streaming kernel: one AVX-512 register per row.
+const TILE_COLS: usize = 16;
+/// A kernel's sums: its first `R` rows (up to [`STREAM_MAX_ROWS`], 16 registers of AVX-512's
+/// 32).
+type Tile = [[f32; TILE_COLS]; STREAM_MAX_ROWS];
+type TileFn = unsafe fn(&[f32], &[f32]) -> Tile;
 
-/// `x (TILE_ROWS x k) * panel (k x TILE_COLS)`. Inlined into each target-feature wrapper
-/// below so that one body compiles to each instruction set.
+/// `x (R x k, given transposed: xt[kk * R + r]) * panel (k x TILE_COLS)` into the first `R`
+/// rows, with fused multiply-adds where `FMA` (one rounding per step, as the AVX-512 kernel;
+/// without, a product and a sum). Inlined into the AVX2 wrapper and the generic one.
 #[inline(always)]
-fn tile_body(x: &[f32], k: usize, panel: &[f32]) -> Tile {
-    let mut acc = [[0f32; TILE_COLS]; TILE_ROWS];
-    let xr: [&[f32]; TILE_ROWS] = std::array::from_fn(|r| &x[r * k..(r + 1) * k]);
-    for (kk, wr) in panel.chunks_exact(TILE_COLS).enumerate().take(k) {
-        for (a, xrow) in acc.iter_mut().zip(&xr) {
-            let xv = xrow[kk];
-            for (o, wv) in a.iter_mut().zip(wr) {
-                *o += xv * wv;
+fn tile_body<const R: usize, const FMA: bool>(xt: &[f32], panel: &[f32]) -> Tile {
+    let mut acc = [[0f32; TILE_COLS]; STREAM_MAX_ROWS];
+    for (xk, wr) in xt.chunks_exact(R).zip(panel.chunks_exact(TILE_COLS)) {
+        for (a, &xv) in acc.iter_mut().zip(xk) {
+            for (o, &wv) in a.iter_mut().zip(wr) {
+                *o = if FMA {
+                    xv.mul_add(wv, *o)
+                } else {
+                    *o + xv * wv
+                };
             }
         }
     }
     acc
 }
 
+/// How far ahead of its reads the AVX-512 kernel asks for the weights (2 KiB, 32 steps; past a
+/// panel's end is the next panel, which the next call reads). One stream per core from memory
+/// was 7-9 GB/s at 14 rows without it, 10-12 with it (a loop over 40 distinct 512 x 3200
+/// layers, 262 MB).
+const PREFETCH_FLOATS: usize = 512;
+
+/// The AVX-512 kernel in intrinsics: written as arrays, the compiler kept more than a few rows
+/// of sums in memory rather than in registers (ten times slower at 8 rows).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn tile_avx512(x: &[f32], k: usize, panel: &[f32]) -> Tile {
-    tile_body(x, k, panel)
+unsafe fn tile_avx512<const R: usize>(xt: &[f32], panel: &[f32]) -> Tile {
+    use std::arch::x86_64::*;
+    let mut acc = [_mm512_setzero_ps(); R];
+    for (xk, wr) in xt.chunks_exact(R).zip(panel.chunks_exact(TILE_COLS)) {
+        // SAFETY: wr holds TILE_COLS = 16 floats.
+        let w = unsafe { _mm512_loadu_ps(wr.as_ptr()) };
+        _mm_prefetch::<_MM_HINT_T0>(wr.as_ptr().wrapping_add(PREFETCH_FLOATS).cast());
+        for (a, &xv) in acc.iter_mut().zip(xk) {
+            *a = _mm512_fmadd_ps(_mm512_set1_ps(xv), w, *a);
+        }
+    }
+    let mut out = [[0f32; TILE_COLS]; STREAM_MAX_ROWS];
+    for (o, a) in out.iter_mut().zip(acc) {
+        // SAFETY: o holds 16 floats.
+        unsafe { _mm512_storeu_ps(o.as_mut_ptr(), a) };
+    }
+    out
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn tile_avx2(x: &[f32], k: usize, panel: &[f32]) -> Tile {
-    tile_body(x, k, panel)
+#[target_feature(enable = "avx2,fma")]
+unsafe fn tile_avx2<const R: usize>(xt: &[f32], panel: &[f32]) -> Tile {
+    tile_body::<R, true>(xt, panel)
 }
 
-unsafe fn tile_generic(x: &[f32], k: usize, panel: &[f32]) -> Tile {
-    tile_body(x, k, panel)
+unsafe fn tile_generic<const R: usize>(xt: &[f32], panel: &[f32]) -> Tile {
+    tile_body::<R, false>(xt, panel)
 }
 
-/// The widest kernel this CPU runs.
-fn tile_fn() -> TileFn {
+/// The widest kernel this CPU runs, for `rows` rows (1 to [`STREAM_MAX_ROWS`]).
+fn tile_fn(rows: usize) -> TileFn {
+    macro_rules! for_rows {
+        ($kernel:ident: $($r:literal)*) => {
+            match rows {
+                $($r => $kernel::<$r> as TileFn,)*
+                _ => $kernel::<STREAM_MAX_ROWS> as TileFn,
+            }
+        };
+    }
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
-            return tile_avx512;
+            return for_rows!(tile_avx512: 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15);
         }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            return tile_avx2;
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            return for_rows!(tile_avx2: 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15);
         }
     }
-    tile_generic
+    for_rows!(tile_generic: 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15)
 }
 
 #[cfg(test)]
@@ -194,7 +232,7 @@ mod tests {
     use burn::tensor::{Device, Distribution};
 
     /// The streamed path against burn's Linear, at widths that leave a partial panel and a
-    /// partial column block, and a row count that leaves a partial row group; above
+    /// partial column block, row counts 1, 3, 8, 14 and 16 (each its own kernel); above
     /// STREAM_MAX_ROWS the call goes to burn.
     #[test]
     fn matches_burn_linear() {
@@ -203,6 +241,8 @@ mod tests {
             (1, 7, 5),
             (3, 512, 3200),
             (14, 64, 300),
+            (8, 40, 70),
+            (16, 48, 33),
             (17, 96, 260),
             (100, 33, 9),
         ] {
