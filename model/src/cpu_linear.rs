@@ -21,26 +21,20 @@ pub const STREAM_MAX_ROWS: usize = 16;
 /// columns of an attention projection, so a core slowed by another process hands work over.
 const COLUMN_BLOCK: usize = 4 * TILE_COLS;
 
-/// A burn `Linear` (`y = x W + b`, `W` stored `[d_in, d_out]`) with its weights packed for
-/// streaming: column panels of `TILE_COLS`, each `d_in x TILE_COLS` contiguous (the last padded
-/// with zeros), so a tile's sums read one sequential run of memory.
+/// A `[d_in, d_out]` weight matrix packed for streaming: column panels of `TILE_COLS`, each
+/// `d_in x TILE_COLS` contiguous (the last padded with zeros), so a tile's sums read one
+/// sequential run of memory. Also the CPU trunk's layer4 convolutions, whose maps are a few
+/// pixels at 96x128.
 #[derive(Debug, Clone)]
-pub struct CpuLinear {
+pub(crate) struct Panels {
     d_in: usize,
     d_out: usize,
     panels: Vec<f32>,
-    bias: Option<Vec<f32>>,
 }
 
-impl CpuLinear {
-    pub fn new(linear: &Linear) -> Result<Self, ModelError> {
-        let [d_in, d_out] = linear.weight.dims();
-        let read = |d: TensorData, what: &str| {
-            d.convert::<f32>()
-                .try_into_vec::<f32>()
-                .map_err(|e| ModelError::Weights(format!("CPU linear: reading the {what}: {e:?}")))
-        };
-        let w = read(linear.weight.val().into_data(), "weight")?;
+impl Panels {
+    /// `w`: `[d_in, d_out]` row-major.
+    pub(crate) fn new(w: &[f32], d_in: usize, d_out: usize) -> Self {
         let n_panels = d_out.div_ceil(TILE_COLS);
         let mut panels = vec![0f32; n_panels * d_in * TILE_COLS];
         for (p, panel) in panels.chunks_exact_mut(d_in * TILE_COLS).enumerate() {
@@ -49,37 +43,11 @@ impl CpuLinear {
                 dst[..c1 - c0].copy_from_slice(&w[kk * d_out + c0..kk * d_out + c1]);
             }
         }
-        Ok(Self {
+        Self {
             d_in,
             d_out,
             panels,
-            bias: linear
-                .bias
-                .as_ref()
-                .map(|b| read(b.val().into_data(), "bias"))
-                .transpose()?,
-        })
-    }
-
-    /// `x [B, S, d_in]` to `[B, S, d_out]`; the same function as `linear.forward(x)`, which it
-    /// falls back to should `x` not be plain f32 data.
-    pub fn forward(&self, linear: &Linear, x: Tensor<3>) -> Tensor<3> {
-        if !self.streams(&x) {
-            return crate::linear::linear(linear, x);
         }
-        let [b, s, _] = x.dims();
-        let Ok(data) = x.clone().into_data().convert::<f32>().try_into_vec::<f32>() else {
-            return crate::linear::linear(linear, x);
-        };
-        let out = self.stream(&data, b * s);
-        Tensor::from_data(TensorData::new(out, [b, s, self.d_out]), &x.device())
-    }
-
-    /// Whether `x` streams (at most [`STREAM_MAX_ROWS`] rows of `d_in`); else a gemm
-    /// ([`crate::linear::linear`]) does the work.
-    pub fn streams(&self, x: &Tensor<3>) -> bool {
-        let [b, s, d] = x.dims();
-        b * s <= STREAM_MAX_ROWS && d == self.d_in
     }
 
     /// A few rows (up to [`STREAM_MAX_ROWS`]) through the weights in one pass: each weight read
@@ -87,7 +55,7 @@ impl CpuLinear {
     /// `d_in`. (Groups of 4 rows, each reading a panel again, left the memory idle while the
     /// later groups ran: 14 rows took twice as long as 3. Streaming the decoder's 100 queries
     /// in groups of 16 was slower than the gemm: 6.1-7.9 ms against 5.3-6.7 for the decoder.)
-    fn stream(&self, x: &[f32], rows: usize) -> Vec<f32> {
+    pub(crate) fn stream(&self, x: &[f32], rows: usize) -> Vec<f32> {
         let (k, n) = (self.d_in, self.d_out);
         assert!(rows <= STREAM_MAX_ROWS, "cpu_linear: {rows} rows to stream");
         // The rows transposed, `[k][rows]`: a step of the kernel reads one run of them.
@@ -125,14 +93,63 @@ impl CpuLinear {
                 out[r * n + c0..r * n + c0 + width].copy_from_slice(a);
             }
         }
+        out
+    }
+}
+
+/// A burn `Linear` (`y = x W + b`, `W` stored `[d_in, d_out]`) with its weights packed for
+/// streaming ([`Panels`]).
+#[derive(Debug, Clone)]
+pub struct CpuLinear {
+    weight: Panels,
+    bias: Option<Vec<f32>>,
+}
+
+impl CpuLinear {
+    pub fn new(linear: &Linear) -> Result<Self, ModelError> {
+        let [d_in, d_out] = linear.weight.dims();
+        let read = |d: TensorData, what: &str| {
+            d.convert::<f32>()
+                .try_into_vec::<f32>()
+                .map_err(|e| ModelError::Weights(format!("CPU linear: reading the {what}: {e:?}")))
+        };
+        let w = read(linear.weight.val().into_data(), "weight")?;
+        Ok(Self {
+            weight: Panels::new(&w, d_in, d_out),
+            bias: linear
+                .bias
+                .as_ref()
+                .map(|b| read(b.val().into_data(), "bias"))
+                .transpose()?,
+        })
+    }
+
+    /// `x [B, S, d_in]` to `[B, S, d_out]`; the same function as `linear.forward(x)`, which it
+    /// falls back to should `x` not be plain f32 data.
+    pub fn forward(&self, linear: &Linear, x: Tensor<3>) -> Tensor<3> {
+        if !self.streams(&x) {
+            return crate::linear::linear(linear, x);
+        }
+        let [b, s, _] = x.dims();
+        let Ok(data) = x.clone().into_data().convert::<f32>().try_into_vec::<f32>() else {
+            return crate::linear::linear(linear, x);
+        };
+        let mut out = self.weight.stream(&data, b * s);
         if let Some(bias) = &self.bias {
-            for row in out.chunks_exact_mut(n) {
+            for row in out.chunks_exact_mut(self.weight.d_out) {
                 for (v, b) in row.iter_mut().zip(bias) {
                     *v += b;
                 }
             }
         }
-        out
+        Tensor::from_data(TensorData::new(out, [b, s, self.weight.d_out]), &x.device())
+    }
+
+    /// Whether `x` streams (at most [`STREAM_MAX_ROWS`] rows of `d_in`); else a gemm
+    /// ([`crate::linear::linear`]) does the work.
+    pub fn streams(&self, x: &Tensor<3>) -> bool {
+        let [b, s, d] = x.dims();
+        b * s <= STREAM_MAX_ROWS && d == self.weight.d_in
     }
 }
 

@@ -20,6 +20,7 @@ use rayon::prelude::*;
 
 use crate::ModelError;
 use crate::backbone::{BasicBlock, ResNet18};
+use crate::cpu_linear::{Panels, STREAM_MAX_ROWS};
 use crate::winograd;
 
 /// An NHWC feature map: `n` images of `h x w` pixels with `c` channels, channels innermost.
@@ -45,6 +46,10 @@ struct PackedConv {
     bias: Vec<f32>,
     /// For 3x3 stride-1 convolutions: the weights transformed for [`crate::winograd`].
     winograd: Option<winograd::Weights>,
+    /// For layer4 and the projection (512 output channels): the weights packed for streaming,
+    /// for maps of at most [`STREAM_MAX_ROWS`] pixels (3x4 at 96x128), where the gemm's
+    /// packing of 9.4 MB of weights per convolution costs more than its products.
+    streamed: Option<Panels>,
 }
 
 /// Maps of at least this many pixels per image take the Winograd path (on smaller ones, im2col
@@ -106,6 +111,7 @@ impl PackedConv {
         };
         let winograd = (k == 3 && sh == 1 && pad == 1 && winograd::supports(cin, cout))
             .then(|| winograd::Weights::new(&w, cin, cout, winograd_tile(cout)));
+        let streamed = (cout >= 512).then(|| Panels::new(&weight, k * k * cin, cout));
         Ok(Self {
             k,
             stride: sh,
@@ -115,6 +121,7 @@ impl PackedConv {
             weight,
             bias,
             winograd,
+            streamed,
         })
     }
 
@@ -176,9 +183,28 @@ impl PackedConv {
         let rows = x.n * oh * ow;
         let kdim = self.k * self.k * self.cin;
         let n = self.cout;
-        let mut out = vec![0f32; rows * n];
         // A 1x1 stride-1 convolution reads the NHWC map as it is: no im2col.
         let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
+        if let Some(panels) = self.streamed.as_ref().filter(|_| rows <= STREAM_MAX_ROWS) {
+            let mut col = Vec::new();
+            let lhs: &[f32] = if direct {
+                &x.data
+            } else {
+                col.resize(rows * kdim, 0.0);
+                self.im2col(x, oh, ow, 0, rows, &mut col);
+                &col
+            };
+            let mut out = panels.stream(lhs, rows);
+            epilogue(&mut out, &self.bias, residual.map(|r| &r.data[..]), relu);
+            return FeatureMap {
+                n: x.n,
+                h: oh,
+                w: ow,
+                c: n,
+                data: out,
+            };
+        }
+        let mut out = vec![0f32; rows * n];
         let threads = rayon::current_num_threads().max(1);
         let tile = (TILE_FLOATS / kdim).clamp(16, 1024);
         // Enough tiles to keep every thread busy; where a map is too small for that, one tile
@@ -559,7 +585,9 @@ mod tests {
         assert!(unpacked.is_err(), "an unfolded backbone must be refused");
         net.fold_batch_norm();
         let trunk = CpuVisionTrunk::new(&net, &proj).unwrap();
-        // 97x131: layer1's maps (25x33) take the Winograd path, with partial tiles. 480x640,
+        // 37x53: layer4's maps (2x2, 8 pixels for the two images) and the projection stream
+        // through the weights. 97x131: layer1's maps (25x33) take the Winograd path, with
+        // partial tiles. 480x640,
         // ALOHA's camera: F(4x4, 3x3) on layers 1-3 in several blocks, F(2x2, 3x3) on layer4.
         for [h, w] in [[37, 53], [97, 131], [480, 640]] {
             let x = Tensor::<4>::random([2, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
