@@ -29,6 +29,7 @@ use burn::tensor::{DType, Device, Tensor, TensorData};
 use rayon::prelude::*;
 
 use crate::cpu_conv::{f32s, in_place};
+use crate::winograd::SharedOut;
 
 /// Rows per parallel task of the elementwise passes.
 const ROW_BLOCK: usize = 64;
@@ -126,13 +127,67 @@ pub(crate) unsafe fn gemm_into(
     };
     assert!(lhs.0.len() >= span(m, k, lhs.1, lhs.2));
     assert!(rhs.0.len() >= span(k, n, rhs.1, rhs.2));
+    let threads = rayon::current_num_threads().max(1);
+    if parallel && threads > 1 && n >= SPLIT_MIN_COLUMNS * threads {
+        // Column blocks (multiples of 16 floats), one single-threaded gemm each: every thread
+        // packs only its block of rhs. The gemm crate's own split measured 5-35% slower on the
+        // transformer's shapes alone (100 or 302 rows by 512 or 3200), and whole chunks 3-6%
+        // slower (medians of 19, alternating in one process).
+        let block = n.div_ceil(threads).next_multiple_of(16);
+        let out = SharedOut(dst);
+        (0..n.div_ceil(block)).into_par_iter().for_each(|b| {
+            let (c0, c1) = (b * block, ((b + 1) * block).min(n));
+            // SAFETY: columns c0..c1 of dst, lhs and rhs's columns from c0 (inside the asserted
+            // span); each task writes its own columns of dst.
+            unsafe {
+                gemm_call(
+                    [m, c1 - c0, k],
+                    ({ out }.0.add(c0), dst_rs),
+                    read_dst,
+                    lhs,
+                    (rhs.0.as_ptr().add(c0 * rhs.1), rhs.1, rhs.2),
+                    gemm::Parallelism::None,
+                );
+            }
+        });
+        return;
+    }
     let parallelism = if parallel {
-        gemm::Parallelism::Rayon(rayon::current_num_threads())
+        gemm::Parallelism::Rayon(threads)
     } else {
         gemm::Parallelism::None
     };
     // SAFETY: the asserts keep the operands' indices inside their slices; dst as the caller
     // promises.
+    unsafe {
+        gemm_call(
+            [m, n, k],
+            (dst, dst_rs),
+            read_dst,
+            lhs,
+            (rhs.0.as_ptr(), rhs.1, rhs.2),
+            parallelism,
+        );
+    }
+}
+
+/// Products at least this many columns wide per thread are split by columns across the
+/// threads ([`gemm_into`]).
+const SPLIT_MIN_COLUMNS: usize = 128;
+
+/// The gemm crate's call, `lhs` from a slice and `rhs` from a pointer.
+///
+/// # Safety
+/// As [`gemm_into`], with `rhs` valid for the reads its strides make.
+unsafe fn gemm_call(
+    [m, n, k]: [usize; 3],
+    (dst, dst_rs): (*mut f32, usize),
+    read_dst: bool,
+    lhs: (&[f32], usize, usize),
+    rhs: (*const f32, usize, usize),
+    parallelism: gemm::Parallelism,
+) {
+    // SAFETY: as the caller promises.
     unsafe {
         gemm::gemm(
             m,
@@ -145,7 +200,7 @@ pub(crate) unsafe fn gemm_into(
             lhs.0.as_ptr(),
             lhs.1 as isize,
             lhs.2 as isize,
-            rhs.0.as_ptr(),
+            rhs.0,
             rhs.1 as isize,
             rhs.2 as isize,
             1.0,
