@@ -128,11 +128,13 @@ pub(crate) unsafe fn gemm_into(
     assert!(lhs.0.len() >= span(m, k, lhs.1, lhs.2));
     assert!(rhs.0.len() >= span(k, n, rhs.1, rhs.2));
     let threads = rayon::current_num_threads().max(1);
-    if parallel && threads > 1 && n >= SPLIT_MIN_COLUMNS * threads {
+    if parallel && threads > 1 && n >= SPLIT_MIN_COLUMNS * threads && m <= n {
         // Column blocks (multiples of 16 floats), one single-threaded gemm each: every thread
-        // packs only its block of rhs. The gemm crate's own split measured 5-35% slower on the
-        // transformer's shapes alone (100 or 302 rows by 512 or 3200), and whole chunks 3-6%
-        // slower (medians of 19, alternating in one process).
+        // packs only its block of rhs, and all of lhs, so only where lhs is the smaller
+        // operand (m <= n: inference's few hundred rows; not training's thousands of rows
+        // into 512 columns). The gemm crate's own split measured 5-35% slower on the
+        // transformer's inference shapes alone (100 or 302 rows by 512 or 3200), and whole
+        // chunks 3-6% slower (medians of 19, alternating in one process).
         let block = n.div_ceil(threads).next_multiple_of(16);
         let out = SharedOut(dst);
         (0..n.div_ceil(block)).into_par_iter().for_each(|b| {
