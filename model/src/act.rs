@@ -1,6 +1,8 @@
 //! The ACT network: [latent, state, env_state, camera tokens...] through the transformer encoder,
 //! `chunk_size` zero queries with learned positions through the decoder, and the action head.
 
+use std::sync::{Arc, Mutex};
+
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Embedding, EmbeddingConfig, Linear, LinearConfig};
@@ -62,6 +64,41 @@ pub struct Act {
     /// [`Act::prepare_inference`] on the Flex device.
     #[module(skip)]
     pub cpu_trunk: Option<CpuVisionTrunk>,
+    /// The cameras' sine position embeddings at inference, computed once per feature-map size.
+    #[module(skip)]
+    pub camera_pos: CameraPos,
+}
+
+/// The 2D sine position embedding of a camera's feature map, `[1, h * w, D]`, by map size:
+/// the same for every observation, so inference computes each size once (training computes it
+/// every step, as LeRobot does). Clones share the cache.
+#[derive(Debug, Clone, Default)]
+pub struct CameraPos(Arc<Mutex<Vec<SizedPos>>>);
+
+/// A map size and its embedding.
+type SizedPos = ([usize; 2], Tensor<3>);
+
+impl CameraPos {
+    /// The embedding for a `h x w` map of `d` channels.
+    fn get(&self, [h, w]: [usize; 2], d: usize, device: &Device) -> Tensor<3> {
+        // A poisoned lock only means another thread panicked while holding it: the cache is
+        // a list of finished entries either way.
+        let mut cache = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((_, t)) = cache.iter().find(|(s, _)| *s == [h, w]) {
+            return t.clone();
+        }
+        let t = camera_pos(d, h, w, device);
+        cache.push(([h, w], t.clone()));
+        t
+    }
+}
+
+/// `sine_2d` as tokens: `[1, h * w, d]`.
+fn camera_pos(d: usize, h: usize, w: usize, device: &Device) -> Tensor<3> {
+    sine_2d(d / 2, h, w, device)
+        .reshape([d, h * w])
+        .swap_dims(0, 1)
+        .unsqueeze_dim::<3>(0)
 }
 
 impl Act {
@@ -93,6 +130,7 @@ impl Act {
             config: c.clone(),
             decoder_prefix: None,
             cpu_trunk: None,
+            camera_pos: CameraPos::default(),
         })
     }
 
@@ -219,11 +257,12 @@ impl Act {
                         (feat, [h, w])
                     }
                 };
-                let cam_pos = sine_2d(d / 2, h, w, &device)
-                    .reshape([d, h * w])
-                    .swap_dims(0, 1)
-                    .unsqueeze_dim::<3>(0)
-                    .expand([batch, h * w, d]);
+                let cam_pos = if train {
+                    camera_pos(d, h, w, &device)
+                } else {
+                    self.camera_pos.get([h, w], d, &device)
+                }
+                .expand([batch, h * w, d]);
                 tokens.push(feat);
                 pos.push(cam_pos);
             }
@@ -252,5 +291,25 @@ impl Act {
             actions: linear(&self.action_head, out),
             latent: latent_out,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The inference cache gives each map size its own embedding, the same as computing it,
+    /// and computes each size once.
+    #[test]
+    fn camera_positions_are_cached_per_map_size() {
+        let device = Device::flex();
+        let cache = CameraPos::default();
+        for [h, w] in [[3, 4], [15, 20], [3, 4], [15, 20]] {
+            let got = cache.get([h, w], 64, &device).into_data();
+            let want = camera_pos(64, h, w, &device).into_data();
+            assert_eq!(got, want, "{h}x{w}");
+        }
+        let sizes: Vec<[usize; 2]> = cache.0.lock().unwrap().iter().map(|(s, _)| *s).collect();
+        assert_eq!(sizes, [[3, 4], [15, 20]]);
     }
 }
