@@ -55,11 +55,12 @@ pub struct Act {
     pub action_head: Linear,
     #[module(skip)]
     pub config: ActConfig,
-    /// The first decoder layer's self-attention block output `(skip, x)`, `[1, chunk, D]` each,
-    /// set by [`Act::prepare_inference`]. The decoder's input is zeros plus learned positions, so
-    /// this block is the same for every observation.
+    /// The first decoder layer's self-attention block output `(skip, x)` and its
+    /// cross-attention's projected query, `[1, chunk, D]` each, set by
+    /// [`Act::prepare_inference`]. The decoder's input is zeros plus learned positions, so these
+    /// are the same for every observation.
     #[module(skip)]
-    pub decoder_prefix: Option<(Tensor<3>, Tensor<3>)>,
+    pub decoder_prefix: Option<[Tensor<3>; 3]>,
     /// The backbone and image projection packed for our CPU convolution, set by
     /// [`Act::prepare_inference`] on the Flex device.
     #[module(skip)]
@@ -143,7 +144,8 @@ impl Act {
     }
 
     /// Prepares the network for inference: folds the batch norms, computes the first decoder
-    /// layer's self-attention block once (see `decoder_prefix`) and, on the CPU, packs the
+    /// layer's self-attention block and its cross-attention's query projection once (see
+    /// `decoder_prefix`) and, on the CPU, packs the
     /// vision trunk ([`crate::cpu_trunk`]) and the transformer's linear layers
     /// ([`crate::cpu_linear`]). Do not train or save a prepared network.
     pub fn prepare_inference(&mut self) -> Result<(), ModelError> {
@@ -163,7 +165,9 @@ impl Act {
             let device = self.action_head.weight.device();
             let queries = Tensor::zeros([1, c.chunk_size, c.dim_model], &device);
             let query_pos = self.decoder_pos_embed.weight.val().unsqueeze_dim::<3>(0);
-            l0.self_attention_block(queries, &query_pos)
+            let (skip, x) = l0.self_attention_block(queries, &query_pos);
+            let query = l0.cross_query(&x, &query_pos);
+            [skip, x, query]
         });
         Ok(())
     }
@@ -277,10 +281,15 @@ impl Act {
             .unsqueeze_dim::<3>(0)
             .expand([batch, c.chunk_size, d]);
         let out = match (&self.decoder_prefix, train) {
-            (Some((skip, x)), false) => {
+            (Some([skip, x, query]), false) => {
                 let b = |t: &Tensor<3>| t.clone().expand([batch, c.chunk_size, d]);
-                self.decoder
-                    .forward_from((b(skip), b(x)), &memory, &query_pos, &pos)
+                self.decoder.forward_from(
+                    (b(skip), b(x)),
+                    Some(b(query)),
+                    &memory,
+                    &query_pos,
+                    &pos,
+                )
             }
             _ => {
                 let queries = Tensor::zeros([batch, c.chunk_size, d], &device);

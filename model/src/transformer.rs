@@ -54,13 +54,28 @@ fn attend(
     [query, key, value]: [Tensor<3>; 3],
     key_padding_mask: Option<Tensor<2, Bool>>,
 ) -> Tensor<3> {
-    let [b, s1, d] = query.dims();
-    let s2 = key.dims()[1];
-    let project = |packed: Option<&CpuLinear>, l: &Linear, x: Tensor<3>| match packed {
+    let q = project(cpu.map(|c| &c.query), &mha.query, query);
+    attend_projected(mha, cpu, q, [key, value], key_padding_mask)
+}
+
+/// A linear through its packed form when there is one.
+fn project(packed: Option<&CpuLinear>, l: &Linear, x: Tensor<3>) -> Tensor<3> {
+    match packed {
         Some(p) => p.forward(l, x),
         None => linear(l, x),
-    };
-    let q = project(cpu.map(|c| &c.query), &mha.query, query);
+    }
+}
+
+/// [`attend`] from the query already projected.
+fn attend_projected(
+    mha: &MultiHeadAttention,
+    cpu: Option<&CpuAttention>,
+    q: Tensor<3>,
+    [key, value]: [Tensor<3>; 2],
+    key_padding_mask: Option<Tensor<2, Bool>>,
+) -> Tensor<3> {
+    let [b, s1, d] = q.dims();
+    let s2 = key.dims()[1];
     let k = project(cpu.map(|c| &c.key), &mha.key, key);
     let v = project(cpu.map(|c| &c.value), &mha.value, value);
     if let Some(context) = attention(mha, [&q, &k, &v], key_padding_mask.as_ref()) {
@@ -314,21 +329,34 @@ impl DecoderLayer {
         }
     }
 
+    /// The cross-attention's projected query from the self-attention block's `x`.
+    pub fn cross_query(&self, x: &Tensor<3>, query_pos: &Tensor<3>) -> Tensor<3> {
+        let cpu = self.cpu_cross_attn.as_ref().map(|c| &c.query);
+        project(
+            cpu,
+            &self.multihead_attn.query,
+            with_pos(x, Some(query_pos)),
+        )
+    }
+
     /// Cross-attention over the memory and the feed-forward block, from the self-attention
-    /// block's `(skip, x)`.
+    /// block's `(skip, x)` and, when given, the cross-attention's projected query
+    /// ([`Self::cross_query`]: the same for every observation in the first layer).
     pub fn cross_attention_blocks(
         &self,
         (skip, x): (Tensor<3>, Tensor<3>),
+        query: Option<Tensor<3>>,
         memory: &Tensor<3>,
         query_pos: &Tensor<3>,
         memory_pos: &Tensor<3>,
     ) -> Tensor<3> {
-        let q = with_pos(&x, Some(query_pos));
+        let q = query.unwrap_or_else(|| self.cross_query(&x, query_pos));
         let k = with_pos(memory, Some(memory_pos));
-        let context = attend(
+        let context = attend_projected(
             &self.multihead_attn,
             self.cpu_cross_attn.as_ref(),
-            [q, k, memory.clone()],
+            q,
+            [k, memory.clone()],
             None,
         );
         let x = residual_dropout(skip, &self.dropout2, context);
@@ -354,7 +382,7 @@ impl DecoderLayer {
         memory_pos: &Tensor<3>,
     ) -> Tensor<3> {
         let sa = self.self_attention_block(x, query_pos);
-        self.cross_attention_blocks(sa, memory, query_pos, memory_pos)
+        self.cross_attention_blocks(sa, None, memory, query_pos, memory_pos)
     }
 }
 
@@ -386,7 +414,7 @@ impl Decoder {
             None => layer_norm(&self.norm, x),
             Some(l0) => {
                 let first = l0.self_attention_block(x, query_pos);
-                self.forward_from(first, memory, query_pos, memory_pos)
+                self.forward_from(first, None, memory, query_pos, memory_pos)
             }
         }
     }
@@ -398,16 +426,19 @@ impl Decoder {
     }
 
     /// The forward pass from the first layer's self-attention block output
-    /// ([`DecoderLayer::self_attention_block`]), which depends on the decoder input and the query
+    /// ([`DecoderLayer::self_attention_block`]) and, when given, its cross-attention's projected
+    /// query ([`DecoderLayer::cross_query`]), which depend on the decoder input and the query
     /// positions only. Needs at least one layer.
     pub fn forward_from(
         &self,
         first: (Tensor<3>, Tensor<3>),
+        query: Option<Tensor<3>>,
         memory: &Tensor<3>,
         query_pos: &Tensor<3>,
         memory_pos: &Tensor<3>,
     ) -> Tensor<3> {
-        let mut x = self.layers[0].cross_attention_blocks(first, memory, query_pos, memory_pos);
+        let mut x =
+            self.layers[0].cross_attention_blocks(first, query, memory, query_pos, memory_pos);
         for l in &self.layers[1..] {
             x = l.forward(x, memory, query_pos, memory_pos);
         }
