@@ -587,8 +587,8 @@ mod tests {
         let trunk = CpuVisionTrunk::new(&net, &proj).unwrap();
         // 37x53: layer4's maps (2x2, 8 pixels for the two images) and the projection stream
         // through the weights. 97x131: layer1's maps (25x33) take the Winograd path, with
-        // partial tiles. 480x640,
-        // ALOHA's camera: F(4x4, 3x3) on layers 1-3 in several blocks, F(2x2, 3x3) on layer4.
+        // partial tiles. 480x640, ALOHA's camera: F(4x4, 3x3) on layers 1-3 (layer1 in blocks
+        // per core, the others one block split by point), F(2x2, 3x3) on layer4.
         for [h, w] in [[37, 53], [97, 131], [480, 640]] {
             let x = Tensor::<4>::random([2, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
             let feat = net.forward(x.clone());
