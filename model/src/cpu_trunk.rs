@@ -172,6 +172,85 @@ impl PackedConv {
         }
     }
 
+    /// `max_pool_3x3_s2(relu(conv(x) + bias))` (conv1 and the max pool), the convolution
+    /// computed in bands of pooled rows into a per-thread buffer that the pool reads while it is
+    /// in cache: the convolution's output (19.6 MB at 480x640) is never written out whole. The
+    /// bands overlap by one convolution row, computed twice.
+    fn forward_max_pooled(&self, x: &FeatureMap) -> FeatureMap {
+        let (oh, ow, n) = (self.out_size(x.h), self.out_size(x.w), self.cout);
+        let (ph, pw) = (oh.div_ceil(2), ow.div_ceil(2));
+        let kdim = self.k * self.k * self.cin;
+        let tile = (TILE_FLOATS / kdim).clamp(16, 1024);
+        // At least two bands per thread, so small maps (96x128: 24 pooled rows) keep both busy.
+        let threads = rayon::current_num_threads().max(1);
+        let band_rows = POOL_BAND_ROWS.min(ph.div_ceil(2 * threads)).max(1);
+        let mut out = vec![0f32; x.n * ph * pw * n];
+        for (img, dst) in out.chunks_exact_mut(ph * pw * n).enumerate() {
+            dst.par_chunks_mut(band_rows * pw * n)
+                .enumerate()
+                .for_each_init(
+                    || (Vec::new(), Vec::new()),
+                    |(col, conv), (band, dst)| {
+                        let p0 = band * band_rows;
+                        let p1 = p0 + dst.len() / (pw * n);
+                        // The convolution rows the band's pooling windows cover.
+                        let (y0, y1) = ((2 * p0).saturating_sub(1), (2 * p1).min(oh));
+                        let start = (img * oh + y0) * ow;
+                        conv.resize((y1 - y0) * ow * n, 0.0);
+                        for (t, c) in conv.chunks_mut(tile * n).enumerate() {
+                            let m = c.len() / n;
+                            col.resize(m * kdim, 0.0);
+                            self.im2col(x, oh, ow, start + t * tile, m, col);
+                            self.gemm_tile(col, c, gemm::Parallelism::None);
+                            epilogue(c, &self.bias, None, true);
+                        }
+                        for (r, d) in dst.chunks_exact_mut(pw * n).enumerate() {
+                            pool_row(conv, [y0, y1], ow, n, p0 + r, d);
+                        }
+                    },
+                );
+        }
+        FeatureMap {
+            n: x.n,
+            h: ph,
+            w: pw,
+            c: n,
+            data: out,
+        }
+    }
+
+    /// `dst (m x cout) = lhs (m x kdim) · weight`, m from `dst`'s length.
+    fn gemm_tile(&self, lhs: &[f32], dst: &mut [f32], par: gemm::Parallelism) {
+        let (kdim, n) = (self.k * self.k * self.cin, self.cout);
+        let m = dst.len() / n;
+        assert_eq!(lhs.len(), m * kdim, "cpu_trunk: im2col tile size");
+        // SAFETY: dst is m x n row-major, lhs m x kdim row-major (asserted), weight kdim x n
+        // row-major.
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                kdim,
+                dst.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                lhs.as_ptr(),
+                1,
+                kdim as isize,
+                self.weight.as_ptr(),
+                1,
+                n as isize,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                par,
+            );
+        }
+    }
+
     /// Any convolution as im2col tiles and one gemm per tile.
     fn forward_im2col(
         &self,
@@ -226,31 +305,7 @@ impl PackedConv {
             } else {
                 gemm::Parallelism::None
             };
-            // SAFETY: dst is m x n row-major, lhs m x kdim row-major, weight kdim x n row-major;
-            // the slices are exactly those sizes.
-            unsafe {
-                gemm::gemm(
-                    m,
-                    n,
-                    kdim,
-                    dst.as_mut_ptr(),
-                    1,
-                    n as isize,
-                    false,
-                    lhs.as_ptr(),
-                    1,
-                    kdim as isize,
-                    self.weight.as_ptr(),
-                    1,
-                    n as isize,
-                    0.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    par,
-                );
-            }
+            self.gemm_tile(lhs, dst, par);
             let res = residual.map(|r| &r.data[start * n..(start + m) * n]);
             epilogue(dst, &self.bias, res, relu);
         };
@@ -336,40 +391,32 @@ fn epilogue(dst: &mut [f32], bias: &[f32], residual: Option<&[f32]>, relu: bool)
     }
 }
 
-/// torchvision's max pool (3x3, stride 2, padding 1: the padding never wins a max).
-fn max_pool_3x3_s2(x: &FeatureMap) -> FeatureMap {
-    let (oh, ow, c) = (x.h.div_ceil(2), x.w.div_ceil(2), x.c);
-    let mut out = vec![f32::NEG_INFINITY; x.n * oh * ow * c];
-    out.par_chunks_mut(ow * c)
-        .enumerate()
-        .for_each(|(row, dst)| {
-            let (img, y) = (row / oh, row % oh);
-            for ky in 0..3 {
-                let iy = (2 * y + ky) as isize - 1;
-                if iy < 0 || iy >= x.h as isize {
+/// The most pooled rows per band of [`PackedConv::forward_max_pooled`]: 8 (17 convolution
+/// rows, 1.4 MB at 480x640, in a core's L2).
+const POOL_BAND_ROWS: usize = 8;
+
+/// One output row `py` of the 3x3 stride-2 max pool (padding 1, as torch's: padded cells never
+/// win) from convolution rows `rows[0]..rows[1]` of a `w`-wide, `c`-channel map held in `src`.
+fn pool_row(src: &[f32], rows: [usize; 2], w: usize, c: usize, py: usize, dst: &mut [f32]) {
+    dst.fill(f32::NEG_INFINITY);
+    for ky in 0..3 {
+        let iy = (2 * py + ky) as isize - 1;
+        if iy < rows[0] as isize || iy >= rows[1] as isize {
+            continue;
+        }
+        let src_row = (iy as usize - rows[0]) * w;
+        for (xo, d) in dst.chunks_exact_mut(c).enumerate() {
+            for kx in 0..3 {
+                let ix = (2 * xo + kx) as isize - 1;
+                if ix < 0 || ix >= w as isize {
                     continue;
                 }
-                let src_row = (img * x.h + iy as usize) * x.w;
-                for (xo, d) in dst.chunks_exact_mut(c).enumerate() {
-                    for kx in 0..3 {
-                        let ix = (2 * xo + kx) as isize - 1;
-                        if ix < 0 || ix >= x.w as isize {
-                            continue;
-                        }
-                        let s = &x.data[(src_row + ix as usize) * c..][..c];
-                        for (a, b) in d.iter_mut().zip(s) {
-                            *a = a.max(*b);
-                        }
-                    }
+                let s = &src[(src_row + ix as usize) * c..][..c];
+                for (a, b) in d.iter_mut().zip(s) {
+                    *a = a.max(*b);
                 }
             }
-        });
-    FeatureMap {
-        n: x.n,
-        h: oh,
-        w: ow,
-        c,
-        data: out,
+        }
     }
 }
 
@@ -464,7 +511,7 @@ impl CpuVisionTrunk {
         }
         let data = to_vec(image.permute([0, 2, 3, 1]).into_data(), "image")?;
         let x = FeatureMap { n, h, w, c, data };
-        let mut x = max_pool_3x3_s2(&self.conv1.forward(&x, None, true));
+        let mut x = self.conv1.forward_max_pooled(&x);
         for b in &self.blocks {
             x = b.forward(x);
         }
