@@ -70,14 +70,14 @@ pub struct Act {
     pub camera_pos: CameraPos,
 }
 
-/// The 2D sine position embedding of a camera's feature map, `[1, h * w, D]`, by map size:
-/// the same for every observation, so inference computes each size once (training computes it
-/// every step, as LeRobot does). Clones share the cache.
+/// The 2D sine position embedding of a camera's feature map, `[1, h * w, D]`, by map size and
+/// device: the same for every observation, so inference computes each size once (training
+/// computes it every step, as LeRobot does). Clones share the cache.
 #[derive(Debug, Clone, Default)]
 pub struct CameraPos(Arc<Mutex<Vec<SizedPos>>>);
 
-/// A map size and its embedding.
-type SizedPos = ([usize; 2], Tensor<3>);
+/// A map size, the device and the embedding there.
+type SizedPos = ([usize; 2], Device, Tensor<3>);
 
 impl CameraPos {
     /// The embedding for a `h x w` map of `d` channels.
@@ -85,11 +85,14 @@ impl CameraPos {
         // A poisoned lock only means another thread panicked while holding it: the cache is
         // a list of finished entries either way.
         let mut cache = self.0.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some((_, t)) = cache.iter().find(|(s, _)| *s == [h, w]) {
+        if let Some((_, _, t)) = cache
+            .iter()
+            .find(|(s, dev, _)| *s == [h, w] && dev == device)
+        {
             return t.clone();
         }
         let t = camera_pos(d, h, w, device);
-        cache.push(([h, w], t.clone()));
+        cache.push(([h, w], device.clone(), t.clone()));
         t
     }
 }
@@ -318,7 +321,7 @@ mod tests {
             let want = camera_pos(64, h, w, &device).into_data();
             assert_eq!(got, want, "{h}x{w}");
         }
-        let sizes: Vec<[usize; 2]> = cache.0.lock().unwrap().iter().map(|(s, _)| *s).collect();
+        let sizes: Vec<[usize; 2]> = cache.0.lock().unwrap().iter().map(|(s, _, _)| *s).collect();
         assert_eq!(sizes, [[3, 4], [15, 20]]);
     }
 }
