@@ -225,27 +225,14 @@ impl PackedConv {
         let m = dst.len() / n;
         assert_eq!(lhs.len(), m * kdim, "cpu_trunk: im2col tile size");
         // SAFETY: dst is m x n row-major, lhs m x kdim row-major (asserted), weight kdim x n
-        // row-major.
+        // row-major; without read_dst dst is only written.
         unsafe {
-            gemm::gemm(
-                m,
-                n,
-                kdim,
-                dst.as_mut_ptr(),
-                1,
-                n as isize,
+            crate::linear::gemm_call(
+                [m, n, kdim],
+                (dst.as_mut_ptr(), n),
                 false,
-                lhs.as_ptr(),
-                1,
-                kdim as isize,
-                self.weight.as_ptr(),
-                1,
-                n as isize,
-                0.0,
-                1.0,
-                false,
-                false,
-                false,
+                (lhs, 1, kdim),
+                (self.weight.as_ptr(), 1, n),
                 par,
             );
         }

@@ -3,17 +3,17 @@
 //! output. Training runs every linear through it; inference every linear of more rows than
 //! [`crate::cpu_linear`] streams (the encoder's image tokens, the decoder's 100 queries).
 //!
-//! Through burn, a training step's linear is a tracked matmul and a tracked bias add, and
-//! burn-flex allocates every matmul output as `vec![0u8; n]` and then copies it into an aligned
-//! buffer: a zeroing and a copy of the whole output on one thread before the product starts, then
-//! the bias add, then (in the feed-forward) a ReLU, each a further pass, and in the backward the
-//! same allocation for `dx` and `dW` and a single-threaded column sum for `db`. ACT's transformer
-//! runs 65 linears a step state-only (6 in each of the VAE encoder's and the encoder's 4 layers,
-//! 10 in the decoder layer, 7 input and output projections), over up to `batch · 102` rows: a state-only step's second thread
-//! sat idle through that work. Here the output is filled with the bias in parallel and the gemm
-//! adds the product to it; ReLU is one parallel pass while the rows are fresh; the gradients are
-//! written straight by the gemm into fresh buffers, and `db` is summed by column blocks, each
-//! block's rows in order, so every run gives the same bits.
+//! Through burn, a training step's linear is a tracked matmul and a tracked bias add, and burn-flex
+//! allocates every matmul output as `vec![0u8; n]` and then copies it into an aligned buffer: a
+//! zeroing and a copy of the whole output on one thread before the product starts, then the bias
+//! add, then (in the feed-forward) a ReLU, each a further pass, and in the backward the same
+//! allocation for `dx` and `dW` and a single-threaded column sum for `db`. ACT's transformer runs
+//! 65 linears a step state-only (6 in each of the VAE encoder's and the encoder's 4 layers, 10 in
+//! the decoder layer, 7 input and output projections), over up to `batch · 102` rows: a state-only
+//! step's second thread sat idle through that work. Here the output is filled with the bias in
+//! parallel and the gemm adds the product to it; ReLU is one parallel pass while the rows are
+//! fresh; the gradients are written straight by the gemm into fresh buffers, and `db` is summed by
+//! column blocks, each block's rows in order, so every run gives the same bits.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -177,11 +177,12 @@ pub(crate) unsafe fn gemm_into(
 /// threads ([`gemm_into`]).
 const SPLIT_MIN_COLUMNS: usize = 128;
 
-/// The gemm crate's call, `lhs` from a slice and `rhs` from a pointer.
+/// The gemm crate's call, `lhs` from a slice and `rhs` from a pointer, with the parallelism
+/// given (the CPU trunk picks its own per im2col tile).
 ///
 /// # Safety
 /// As [`gemm_into`], with `rhs` valid for the reads its strides make.
-unsafe fn gemm_call(
+pub(crate) unsafe fn gemm_call(
     [m, n, k]: [usize; 3],
     (dst, dst_rs): (*mut f32, usize),
     read_dst: bool,
