@@ -7,8 +7,9 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use act_data::video::{Codec, encode_frames};
+use act_infer::checkpoint::CameraShapes;
 use act_infer::policy::Image as PolicyImage;
-use act_infer::{Observation, Policy};
+use act_infer::{Controller, Execution, Observation};
 use plotters::prelude::*;
 use serde::Serialize;
 
@@ -43,6 +44,9 @@ pub struct EpisodeResult {
     pub ret: f64,
     pub success: bool,
     pub steps: usize,
+    /// FNV-1a of the executed actions' f32 bits, in order: two runs that executed the same
+    /// actions (in process, or through `act-infer serve`) have the same fingerprint.
+    pub action_fingerprint: String,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -55,23 +59,23 @@ pub struct RolloutReport {
     pub task: Task,
     pub ensemble: Option<f64>,
     pub n_action_steps: usize,
+    /// How chunks became actions (the queue, ensembling, the guide's blend).
+    pub execution: String,
+    /// The policy server, when the policy ran behind one.
+    pub server: Option<String>,
     /// Median time of one `select_action` call, ms.
     pub policy_step_median_ms: f64,
     pub videos: Vec<PathBuf>,
 }
 
-fn observation(policy: &Policy, o: &Obs) -> Observation {
+fn observation(cameras: &CameraShapes, o: &Obs) -> Observation {
     let mut images = BTreeMap::new();
-    for (key, _) in policy.cameras() {
+    for (key, _) in cameras {
         let cam = key.strip_prefix("observation.images.").unwrap_or(key);
         if let Some(img) = o.images.get(cam) {
             images.insert(
                 key.clone(),
-                PolicyImage {
-                    height: img.height,
-                    width: img.width,
-                    rgb: img.rgb.clone(),
-                },
+                PolicyImage::rgb8(img.height, img.width, img.rgb.clone()),
             );
         }
     }
@@ -83,8 +87,7 @@ fn observation(policy: &Policy, o: &Obs) -> Observation {
 }
 
 /// The simulator cameras a policy reads, and the one size they share.
-fn policy_cameras(policy: &Policy) -> Result<(Vec<String>, (usize, usize)), EvalError> {
-    let cams = policy.cameras();
+fn policy_cameras(cams: &CameraShapes) -> Result<(Vec<String>, (usize, usize)), EvalError> {
     let mut names = Vec::new();
     let mut size = None;
     for (key, [_, h, w]) in cams {
@@ -103,19 +106,29 @@ fn policy_cameras(policy: &Policy) -> Result<(Vec<String>, (usize, usize)), Eval
     Ok((names, size.unwrap_or((480, 640))))
 }
 
+/// The execution a rollout config asks for, given the checkpoint's n_action_steps.
+pub fn execution(cfg: &RolloutConfig, default_n_action_steps: usize) -> Execution {
+    match cfg.ensemble {
+        Some(coeff) => Execution::Ensemble { coeff },
+        None => Execution::Queue {
+            n_action_steps: cfg.n_action_steps.unwrap_or(default_n_action_steps),
+        },
+    }
+}
+
+/// Runs the episodes with `policy` as configured by its caller (the execution set on the
+/// in-process policy or on the remote client; [`execution`] reads it from the config).
 pub fn rollout(
     sim: &mut Sim,
-    policy: &mut Policy,
+    policy: &mut dyn Controller,
     cfg: &RolloutConfig,
+    server: Option<String>,
     progress: Option<&indicatif::ProgressBar>,
 ) -> Result<RolloutReport, EvalError> {
-    policy.set_temporal_ensemble(cfg.ensemble);
-    if let (Some(n), None) = (cfg.n_action_steps, cfg.ensemble) {
-        policy.set_n_action_steps(n)?;
-    }
-    let (cameras, size) = policy_cameras(policy)?;
+    let cams = policy.cameras().clone();
+    let (cameras, size) = policy_cameras(&cams)?;
     let dim = cfg.task.env_state_dim();
-    if let Some(d) = policy.config.features.env_state_dim.filter(|d| *d != dim) {
+    if let Some(d) = policy.env_state_dim().filter(|d| *d != dim) {
         return Err(EvalError::Invalid(format!(
             "the policy reads a {d}-D environment state; {} gives {dim}",
             cfg.task.name()
@@ -136,7 +149,8 @@ pub fn rollout(
             size,
             quality: cfg.quality,
         })?;
-        policy.reset();
+        policy.reset()?;
+        let mut fingerprint = Fnv::new();
         let mut frames = Vec::new();
         let video_cam = vec![cfg.video_camera.clone()];
         let grab = |sim: &mut Sim, frames: &mut Vec<u8>| -> Result<(), EvalError> {
@@ -152,8 +166,9 @@ pub fn rollout(
         let (mut max_reward, mut ret, mut steps) = (0f64, 0f64, 0);
         for _ in 0..cfg.max_steps {
             let t = Instant::now();
-            let a = policy.select_action(&observation(policy, &obs))?;
+            let a = policy.select_action(&observation(&cams, &obs))?;
             step_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            fingerprint.add(&a);
             let a: Vec<f64> = a.iter().map(|&x| x as f64).collect();
             obs = sim.step(&a)?;
             steps += 1;
@@ -186,6 +201,7 @@ pub fn rollout(
             ret,
             success: max_reward >= 4.0,
             steps,
+            action_fingerprint: fingerprint.hex(),
         });
         if let Some(b) = progress {
             b.inc(1);
@@ -203,14 +219,23 @@ pub fn rollout(
             / n;
     }
     step_ms.sort_by(f64::total_cmp);
+    let execution = policy.execution();
     let report = RolloutReport {
         success_rate: stage_rates[3],
         stage_rates,
         mean_return: results.iter().map(|r| r.ret).sum::<f64>() / n,
         episodes: results,
         task: cfg.task,
-        ensemble: cfg.ensemble,
-        n_action_steps: policy.config.n_action_steps,
+        ensemble: match execution {
+            Execution::Ensemble { coeff } => Some(coeff),
+            _ => None,
+        },
+        n_action_steps: match execution {
+            Execution::Queue { n_action_steps } => n_action_steps,
+            _ => 1,
+        },
+        execution: execution.describe(),
+        server,
         policy_step_median_ms: step_ms.get(step_ms.len() / 2).copied().unwrap_or(0.0),
         videos,
     };
@@ -222,6 +247,27 @@ pub fn rollout(
     Ok(report)
 }
 
+/// FNV-1a, 64 bits, over f32 bit patterns.
+struct Fnv(u64);
+
+impl Fnv {
+    fn new() -> Self {
+        Self(0xcbf2_9ce4_8422_2325)
+    }
+
+    fn add(&mut self, v: &[f32]) {
+        for x in v {
+            for b in x.to_bits().to_le_bytes() {
+                self.0 = (self.0 ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3);
+            }
+        }
+    }
+
+    fn hex(&self) -> String {
+        format!("{:016x}", self.0)
+    }
+}
+
 /// Stage rates as bars, and each episode's maximum reward.
 pub fn plot_summary(r: &RolloutReport, out: &Path) -> Result<(), EvalError> {
     act_data::plot::register_font();
@@ -229,10 +275,7 @@ pub fn plot_summary(r: &RolloutReport, out: &Path) -> Result<(), EvalError> {
         |e: &dyn std::fmt::Display| EvalError::Invalid(format!("{}: plot: {e}", out.display()));
     let root = BitMapBackend::new(out, (1000, 420)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
-    let mode = match r.ensemble {
-        Some(c) => format!("temporal ensembling {c}"),
-        None => format!("action queue, {} steps a chunk", r.n_action_steps),
-    };
+    let mode = &r.execution;
     // The headline spans the figure: in the left panel's caption it was cut at both ends.
     let root = root
         .titled(
@@ -310,6 +353,7 @@ mod tests {
                 ret: (i % 5) as f64 * 25.0,
                 success: i % 5 == 4,
                 steps: 400,
+                action_fingerprint: String::new(),
             })
             .collect();
         let report = RolloutReport {
@@ -320,6 +364,8 @@ mod tests {
             task: crate::sim::Task::TransferCube,
             ensemble: None,
             n_action_steps: 100,
+            execution: "action queue, 100 steps a chunk".into(),
+            server: None,
             policy_step_median_ms: 1.0,
             videos: Vec::new(),
         };

@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use act_eval::record::{RecordConfig, record};
-use act_eval::rollout::{RolloutConfig, rollout};
+use act_eval::rollout::{RolloutConfig, execution, rollout};
 use act_eval::sim::{Quality, Sim, SimConfig, Task};
 use act_infer::Policy;
 use act_train::trainer::RunOptions;
@@ -54,25 +54,21 @@ fn record_train_rollout() {
 
     let mut policy = Policy::load(&out.last_checkpoint, &Device::flex()).unwrap();
     let eval = dir.path().join("eval");
-    let r = rollout(
-        &mut sim,
-        &mut policy,
-        &RolloutConfig {
-            task: Task::TransferCube,
-            episodes: 2,
-            seed: 1000,
-            ensemble: Some(0.01),
-            n_action_steps: None,
-            max_steps: 40,
-            videos: 1,
-            video_camera: "top".into(),
-            video_size: (96, 128),
-            quality: Quality::Fastest,
-            out: eval.clone(),
-        },
-        None,
-    )
-    .unwrap();
+    let cfg = RolloutConfig {
+        task: Task::TransferCube,
+        episodes: 2,
+        seed: 1000,
+        ensemble: Some(0.01),
+        n_action_steps: None,
+        max_steps: 40,
+        videos: 1,
+        video_camera: "top".into(),
+        video_size: (96, 128),
+        quality: Quality::Fastest,
+        out: eval.clone(),
+    };
+    policy.set_execution(execution(&cfg, policy.config.n_action_steps));
+    let r = rollout(&mut sim, &mut policy, &cfg, None, None).unwrap();
     assert_eq!(r.episodes.len(), 2);
     assert!(r.episodes.iter().all(|e| e.steps > 0 && e.steps <= 40));
     assert!((0.0..=1.0).contains(&r.success_rate));

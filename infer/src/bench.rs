@@ -62,14 +62,7 @@ pub fn observation(policy: &Policy) -> Observation {
         .iter()
         .map(|(k, [_, h, w])| {
             let rgb = (0..h * w * 3).map(|i| ((i * 7) % 251) as u8).collect();
-            (
-                k.clone(),
-                Image {
-                    height: *h,
-                    width: *w,
-                    rgb,
-                },
-            )
+            (k.clone(), Image::rgb8(*h, *w, rgb))
         })
         .collect();
     Observation {

@@ -1,7 +1,7 @@
 //! The policy: a checkpoint loaded for control. Observations come in robot units (joint state,
 //! optional environment state, uint8 HxWx3 camera images); actions go out in robot units.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use act_model::{Act, ActConfig, ActInput};
@@ -11,14 +11,47 @@ use crate::InferError;
 use crate::checkpoint::{
     CameraShapes, ENV_STATE, Normalization, STATE, read_config, read_normalization,
 };
-use crate::ensemble::TemporalEnsembler;
+use crate::execution::{Chunk, Execution, Executor};
 
-/// A camera frame as it comes off the camera: packed RGB24, row-major HxWx3.
+/// A camera frame of `height` x `width` pixels, resized to the checkpoint's size when it differs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Image {
     pub height: usize,
     pub width: usize,
-    pub rgb: Vec<u8>,
+    pub pixels: Pixels,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum Pixels {
+    /// As it comes off the camera: packed RGB24, row-major HxWx3.
+    Rgb8(Vec<u8>),
+    /// As LeRobot's datasets hold it: float CHW in [0, 1].
+    Chw32(Vec<f32>),
+}
+
+impl Image {
+    pub fn rgb8(height: usize, width: usize, rgb: Vec<u8>) -> Self {
+        Self {
+            height,
+            width,
+            pixels: Pixels::Rgb8(rgb),
+        }
+    }
+
+    pub fn chw_f32(height: usize, width: usize, chw: Vec<f32>) -> Self {
+        Self {
+            height,
+            width,
+            pixels: Pixels::Chw32(chw),
+        }
+    }
+
+    fn values(&self) -> usize {
+        match &self.pixels {
+            Pixels::Rgb8(v) => v.len(),
+            Pixels::Chw32(v) => v.len(),
+        }
+    }
 }
 
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -35,8 +68,7 @@ pub struct Policy {
     cameras: CameraShapes,
     norm: Normalization,
     device: Device,
-    queue: VecDeque<Vec<f32>>,
-    ensembler: Option<TemporalEnsembler>,
+    executor: Executor,
 }
 
 impl Policy {
@@ -66,52 +98,51 @@ impl Policy {
         if coeff.is_some() {
             self.config.n_action_steps = 1;
         }
-        self.ensembler = coeff.map(|c| TemporalEnsembler::new(c, self.config.chunk_size));
-        self.reset();
+        self.set_execution(match coeff {
+            Some(coeff) => Execution::Ensemble { coeff },
+            None => Execution::Queue {
+                n_action_steps: self.config.n_action_steps,
+            },
+        });
     }
 
     pub fn set_n_action_steps(&mut self, n: usize) -> Result<(), InferError> {
-        if n == 0 || n > self.config.chunk_size {
-            return Err(InferError::Observation(format!(
-                "n_action_steps {n} must be in 1..={}",
-                self.config.chunk_size
-            )));
-        }
+        check_n_action_steps(n, self.config.chunk_size)?;
         self.config.n_action_steps = n;
+        if let Execution::Queue { .. } = self.executor.execution() {
+            self.set_execution(Execution::Queue { n_action_steps: n });
+        }
         self.reset();
         Ok(())
     }
 
+    /// Any of the three execution modes (the queue, LeRobot's ensembling, the guide's blend).
+    pub fn set_execution(&mut self, execution: Execution) {
+        self.executor = Executor::new(execution, self.config.chunk_size);
+    }
+
+    pub fn execution(&self) -> Execution {
+        self.executor.execution()
+    }
+
     /// Call at every episode start.
     pub fn reset(&mut self) {
-        self.queue.clear();
-        if let Some(e) = &mut self.ensembler {
-            e.reset();
-        }
+        self.executor.reset();
     }
 
     /// One action for this control tick.
     pub fn select_action(&mut self, obs: &Observation) -> Result<Vec<f32>, InferError> {
-        if self.ensembler.is_some() {
-            let chunk = self.predict_chunk(obs)?;
-            let e = self
-                .ensembler
-                .as_mut()
-                .ok_or_else(|| InferError::Observation("no ensembler".into()))?;
-            return Ok(e.update(&chunk));
-        }
-        if self.queue.is_empty() {
-            let chunk = self.predict_chunk(obs)?;
-            self.queue
-                .extend(chunk.into_iter().take(self.config.n_action_steps));
-        }
-        self.queue
-            .pop_front()
-            .ok_or_else(|| InferError::Observation("empty action queue".into()))
+        let chunk = match self.executor.needs_chunk() {
+            true => Some(self.predict_chunk(obs)?),
+            false => None,
+        };
+        self.executor
+            .step(chunk)
+            .ok_or_else(|| InferError::Observation("no action for this step".into()))
     }
 
     /// The whole chunk predicted from `obs`, unnormalized: `chunk_size` actions.
-    pub fn predict_chunk(&self, obs: &Observation) -> Result<Vec<Vec<f32>>, InferError> {
+    pub fn predict_chunk(&self, obs: &Observation) -> Result<Chunk, InferError> {
         let (_, v) = self.run(&self.input(std::slice::from_ref(obs))?)?;
         Ok(v.chunks(self.config.features.action_dim)
             .map(<[f32]>::to_vec)
@@ -181,10 +212,10 @@ impl Policy {
                 let img = o.images.get(key).ok_or_else(|| {
                     InferError::Observation(format!("observation {n} lacks camera `{key}`"))
                 })?;
-                if img.rgb.len() != img.height * img.width * 3 {
+                if img.values() != img.height * img.width * 3 {
                     return Err(InferError::Observation(format!(
-                        "`{key}`: {} bytes for {}x{}x3",
-                        img.rgb.len(),
+                        "`{key}`: {} values for {}x{}x3",
+                        img.values(),
                         img.height,
                         img.width
                     )));
@@ -324,17 +355,20 @@ impl Policy {
         norm: Normalization,
         device: &Device,
     ) -> Self {
-        let ensembler = config
-            .temporal_ensemble_coeff
-            .map(|c| TemporalEnsembler::new(c, config.chunk_size));
+        let execution = match config.temporal_ensemble_coeff {
+            Some(coeff) => Execution::Ensemble { coeff },
+            None => Execution::Queue {
+                n_action_steps: config.n_action_steps,
+            },
+        };
+        let executor = Executor::new(execution, config.chunk_size);
         Self {
             model,
             config,
             cameras,
             norm,
             device: device.clone(),
-            queue: VecDeque::new(),
-            ensembler,
+            executor,
         }
     }
 
@@ -343,30 +377,57 @@ impl Policy {
     }
 }
 
-/// uint8 HxWx3 (resized to `size` when it differs) to float CHW in [0, 1], appended.
+/// n_action_steps must lie in 1..=chunk_size.
+pub fn check_n_action_steps(n: usize, chunk_size: usize) -> Result<(), InferError> {
+    if n == 0 || n > chunk_size {
+        return Err(InferError::Observation(format!(
+            "n_action_steps {n} must be in 1..={chunk_size}"
+        )));
+    }
+    Ok(())
+}
+
+/// A frame (resized to `size` when it differs, with a triangle filter) to float CHW in [0, 1],
+/// appended.
 fn push_chw(img: &Image, size: (usize, usize), out: &mut Vec<f32>) {
     let (h, w) = size;
-    let resized;
-    let rgb: &[u8] = if (img.height, img.width) == (h, w) {
-        &img.rgb
-    } else {
-        let src = image::RgbImage::from_raw(img.width as u32, img.height as u32, img.rgb.clone())
-            .unwrap_or_default();
-        resized = image::imageops::resize(
-            &src,
-            w as u32,
-            h as u32,
-            image::imageops::FilterType::Triangle,
-        )
-        .into_raw();
-        &resized
-    };
-    let base = out.len();
-    out.resize(base + 3 * h * w, 0.0);
     let plane = h * w;
-    for (p, px) in rgb.chunks_exact(3).enumerate() {
-        for c in 0..3 {
-            out[base + c * plane + p] = px[c] as f32 / 255.0;
+    let base = out.len();
+    out.resize(base + 3 * plane, 0.0);
+    let same = (img.height, img.width) == (h, w);
+    let filter = image::imageops::FilterType::Triangle;
+    match &img.pixels {
+        Pixels::Rgb8(rgb) => {
+            let resized;
+            let rgb: &[u8] = if same {
+                rgb
+            } else {
+                let src =
+                    image::RgbImage::from_raw(img.width as u32, img.height as u32, rgb.clone())
+                        .unwrap_or_default();
+                resized = image::imageops::resize(&src, w as u32, h as u32, filter).into_raw();
+                &resized
+            };
+            for (p, px) in rgb.chunks_exact(3).enumerate() {
+                for c in 0..3 {
+                    out[base + c * plane + p] = px[c] as f32 / 255.0;
+                }
+            }
+        }
+        Pixels::Chw32(chw) if same => out[base..].copy_from_slice(chw),
+        Pixels::Chw32(chw) => {
+            let src_plane = img.height * img.width;
+            let hwc: Vec<f32> = (0..src_plane)
+                .flat_map(|p| (0..3).map(move |c| chw[c * src_plane + p]))
+                .collect();
+            let src = image::Rgb32FImage::from_raw(img.width as u32, img.height as u32, hwc)
+                .unwrap_or_default();
+            let resized = image::imageops::resize(&src, w as u32, h as u32, filter).into_raw();
+            for (p, px) in resized.chunks_exact(3).enumerate() {
+                for c in 0..3 {
+                    out[base + c * plane + p] = px[c];
+                }
+            }
         }
     }
 }

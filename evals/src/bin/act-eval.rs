@@ -3,9 +3,11 @@
 use std::path::PathBuf;
 
 use act_eval::record::{RecordConfig, record};
-use act_eval::rollout::{RolloutConfig, rollout};
+use act_eval::rollout::{RolloutConfig, execution, rollout};
 use act_eval::sim::{Quality, Sim, SimConfig, Task};
+use act_infer::Controller;
 use act_infer::Policy;
+use act_infer::protocol::ServeMode;
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use clap::{Parser, Subcommand, ValueEnum};
@@ -105,8 +107,16 @@ enum Command {
     /// Runs a policy for seeded episodes and reports success and stage rates.
     Rollout {
         /// A checkpoint directory (act-train's, or LeRobot's save_pretrained layout).
+        #[arg(long, required_unless_present = "server", conflicts_with = "server")]
+        checkpoint: Option<PathBuf>,
+        /// Run the policy behind `act-infer serve` at this URL (ws://HOST:PORT), as a robot
+        /// would. Against a chunk-mode server --ensemble / --n-action-steps apply here; a
+        /// step-mode server runs its own.
         #[arg(long)]
-        checkpoint: PathBuf,
+        server: Option<String>,
+        /// The server's API key.
+        #[arg(long, env = "ACT_INFER_API_KEY", requires = "server")]
+        api_key: Option<String>,
         #[arg(long, value_enum)]
         task: TaskArg,
         #[arg(long, default_value_t = 50)]
@@ -218,6 +228,8 @@ fn main() -> Result<()> {
         }
         Command::Rollout {
             checkpoint,
+            server,
+            api_key,
             task,
             episodes,
             seed,
@@ -231,8 +243,6 @@ fn main() -> Result<()> {
             device: d,
             json,
         } => {
-            let mut policy = Policy::load(&checkpoint, &device(d)?)
-                .with_context(|| format!("loading {}", checkpoint.display()))?;
             let cfg = RolloutConfig {
                 task: task.into(),
                 episodes,
@@ -246,9 +256,35 @@ fn main() -> Result<()> {
                 quality: quality.into(),
                 out,
             };
+            let mut policy: Box<dyn Controller> = match (&checkpoint, &server) {
+                (_, Some(url)) => {
+                    let mut remote = act_infer::remote::connect(url, api_key.as_deref())?;
+                    if remote.metadata().mode == ServeMode::Chunk {
+                        let n = remote.metadata().n_action_steps;
+                        remote.set_execution(execution(&cfg, n))?;
+                    } else if ensemble.is_some() || n_action_steps.is_some() {
+                        bail!(
+                            "{url} serves step mode ({}): --ensemble and --n-action-steps apply to a chunk-mode server",
+                            remote.execution().describe()
+                        );
+                    }
+                    Box::new(remote)
+                }
+                (Some(ckpt), None) => {
+                    let mut p = Policy::load(ckpt, &device(d)?)
+                        .with_context(|| format!("loading {}", ckpt.display()))?;
+                    if let Some(n) = n_action_steps {
+                        p.set_n_action_steps(n)?;
+                    }
+                    let n = p.config.n_action_steps;
+                    p.set_execution(execution(&cfg, n));
+                    Box::new(p)
+                }
+                (None, None) => bail!("give --checkpoint or --server"),
+            };
             let mut sim = Sim::start(SimConfig::discover()?)?;
             let bar = act_data::progress::bar(episodes as u64, "episodes", "evaluating");
-            let r = rollout(&mut sim, &mut policy, &cfg, Some(&bar))?;
+            let r = rollout(&mut sim, policy.as_mut(), &cfg, server.clone(), Some(&bar))?;
             bar.finish_and_clear();
             sim.close()?;
             println!(

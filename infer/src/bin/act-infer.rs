@@ -9,13 +9,16 @@ use clap::{Parser, Subcommand, ValueEnum};
 
 use act_infer::Policy;
 use act_infer::checkpoint::read_config;
+use act_infer::protocol::ServeMode;
+use act_infer::serve::{ServeConfig, Source};
+use act_infer::serve_bench::ServeBenchConfig;
 use act_model::Preset;
 
 #[derive(Parser)]
 #[command(
     name = "act-infer",
     version,
-    about = "Run an ACT policy (act-rs or LeRobot checkpoint) and measure its latency"
+    about = "Run an ACT policy (act-rs or LeRobot checkpoint), serve it to a robot, measure its latency"
 )]
 struct Args {
     #[command(subcommand)]
@@ -26,6 +29,14 @@ struct Args {
 enum DeviceArg {
     Cpu,
     Wgpu,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ModeArg {
+    /// Each request returns the whole chunk [chunk_size, action_dim] (openpi's meaning).
+    Chunk,
+    /// Each connection keeps its own action queue or ensembler; each request returns one action.
+    Step,
 }
 
 #[derive(Subcommand)]
@@ -66,6 +77,103 @@ enum Command {
         #[arg(long)]
         no_prepare: bool,
     },
+    /// Serve the policy over openpi's websocket protocol (msgpack observations keyed by LeRobot's
+    /// feature names in, `actions` out), for robot stacks in any language; the `openpi-client`
+    /// Python package works against it unchanged. Prints `listening on ws://HOST:PORT` on stdout.
+    #[command(after_help = "Examples:\n  \
+        act-infer serve --checkpoint outputs/run/checkpoints/last\n  \
+        act-infer serve --checkpoint CKPT --mode step --ensemble 0.01 --host 0.0.0.0 --api-key \"$KEY\"\n  \
+        act-infer serve --checkpoint CKPT --mode step --query-freq 5 --temperature 10")]
+    Serve {
+        #[arg(long, required_unless_present = "preset")]
+        checkpoint: Option<PathBuf>,
+        /// Serve random weights of a preset's shapes instead of a checkpoint (for benchmarks).
+        #[arg(long, value_enum, conflicts_with = "checkpoint")]
+        preset: Option<Preset>,
+        /// The address to bind; 0.0.0.0 exposes the policy to the network (set --api-key then).
+        #[arg(long, default_value = "127.0.0.1")]
+        host: String,
+        /// 0 picks a free port.
+        #[arg(long, default_value_t = 8000)]
+        port: u16,
+        #[arg(long, value_enum, default_value = "cpu")]
+        device: DeviceArg,
+        /// CPU threads for the network (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+        #[arg(long, value_enum, default_value = "chunk")]
+        mode: ModeArg,
+        /// Step mode: LeRobot's temporal ensembling with this coefficient (predicts every step).
+        #[arg(long)]
+        ensemble: Option<f64>,
+        /// Step mode, action queue: actions executed from each chunk (default: the checkpoint's).
+        #[arg(long)]
+        n_action_steps: Option<usize>,
+        /// Step mode: the ACT guide's loop, a new chunk every N steps blended with the stored ones.
+        #[arg(long)]
+        query_freq: Option<usize>,
+        /// The blend's temperature: weights exp(-age / temperature), newest chunk weighted most.
+        #[arg(long, default_value_t = 10.0, requires = "query_freq")]
+        temperature: f64,
+        /// Require `Authorization: Api-Key <KEY>` on the handshake (401 otherwise).
+        #[arg(long, env = "ACT_INFER_API_KEY")]
+        api_key: Option<String>,
+        /// Connections past this many are closed with 1013 and a reason.
+        #[arg(long, default_value_t = 16)]
+        max_clients: usize,
+        /// Inference workers, each with its own copy of the network.
+        #[arg(long, default_value_t = 1)]
+        workers: usize,
+        /// Close connections silent for this many seconds (0: never).
+        #[arg(long, default_value_t = 0)]
+        idle_timeout: u64,
+        /// The largest camera frame accepted, in pixels (frames are resized to the checkpoint's).
+        #[arg(long, default_value_t = act_infer::protocol::DEFAULT_MAX_FRAME_PIXELS)]
+        max_frame_pixels: usize,
+    },
+    /// A closed control loop at a fixed rate against a server: request latency p50/p90/p99/max,
+    /// the server's infer time, the overhead (latency minus infer), missed deadlines, the rate.
+    ServeBench {
+        #[arg(long, default_value = "ws://127.0.0.1:8000")]
+        url: String,
+        #[arg(long, default_value_t = 50.0)]
+        hz: f64,
+        #[arg(long, default_value_t = 30.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 1)]
+        clients: usize,
+        /// Send camera frames of this size (HxW, uint8; the server resizes): e.g. 480x640.
+        #[arg(long, value_parser = parse_size)]
+        frame_size: Option<(usize, usize)>,
+        #[arg(long, env = "ACT_INFER_API_KEY")]
+        api_key: Option<String>,
+        /// Print one JSON object instead of the table.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (h, w) = s
+        .split_once('x')
+        .ok_or_else(|| format!("`{s}`: expected HxW, e.g. 480x640"))?;
+    let p = |v: &str| {
+        v.parse::<usize>()
+            .ok()
+            .filter(|&n| n > 0)
+            .ok_or_else(|| format!("`{s}`: expected HxW, e.g. 480x640"))
+    };
+    Ok((p(h)?, p(w)?))
+}
+
+fn set_threads(threads: Option<usize>) -> Result<usize> {
+    let threads =
+        threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global()
+        .context("setting the thread count")?;
+    Ok(threads)
 }
 
 fn device(d: DeviceArg) -> Result<Device> {
@@ -118,12 +226,7 @@ fn main() -> Result<()> {
             json,
             no_prepare,
         } => {
-            let threads = threads
-                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build_global()
-                .context("setting the thread count")?;
+            let threads = set_threads(threads)?;
             let dev = device(d)?;
             let (mut policy, name) = match (checkpoint, config) {
                 (Some(c), _) => (
@@ -174,6 +277,101 @@ fn main() -> Result<()> {
                     );
                 }
                 println!("peak RSS          {:8.0} MB", r.peak_rss_mb);
+            }
+        }
+        Command::Serve {
+            checkpoint,
+            preset: p,
+            host,
+            port,
+            device: d,
+            threads,
+            mode,
+            ensemble,
+            n_action_steps,
+            query_freq,
+            temperature,
+            api_key,
+            max_clients,
+            workers,
+            idle_timeout,
+            max_frame_pixels,
+        } => {
+            set_threads(threads)?;
+            let source = match (checkpoint, p) {
+                (Some(c), _) => Source::Checkpoint(c),
+                (None, Some(p)) => Source::Preset(p),
+                (None, None) => anyhow::bail!("give --checkpoint or --preset"),
+            };
+            let cfg = ServeConfig {
+                source,
+                host,
+                port,
+                device: match d {
+                    DeviceArg::Cpu => "cpu".into(),
+                    DeviceArg::Wgpu => "wgpu".into(),
+                },
+                mode: match mode {
+                    ModeArg::Chunk => ServeMode::Chunk,
+                    ModeArg::Step => ServeMode::Step,
+                },
+                ensemble,
+                blend: query_freq.map(|q| (q, temperature)),
+                n_action_steps,
+                api_key: api_key.filter(|k| !k.is_empty()),
+                max_clients,
+                workers,
+                idle_timeout: (idle_timeout > 0)
+                    .then(|| std::time::Duration::from_secs(idle_timeout)),
+                max_frame_pixels,
+            };
+            act_infer::serve::run(cfg, |addr| {
+                println!("listening on ws://{addr}");
+                let _ = std::io::Write::flush(&mut std::io::stdout());
+            })?;
+        }
+        Command::ServeBench {
+            url,
+            hz,
+            seconds,
+            clients,
+            frame_size,
+            api_key,
+            json,
+        } => {
+            let r = act_infer::serve_bench::run(&ServeBenchConfig {
+                url,
+                api_key,
+                hz,
+                seconds,
+                clients,
+                frame_size,
+            })?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{} ({} mode): {} clients at {} Hz for {} s, {} requests of {} bytes, {:.1} Hz a client",
+                    r.url, r.mode, r.clients, r.hz, r.seconds, r.requests, r.frame_bytes, r.rate_hz
+                );
+                for (n, s) in [
+                    ("latency", &r.latency),
+                    ("server infer", &r.infer),
+                    ("overhead", &r.overhead),
+                    ("server decode", &r.decode),
+                ] {
+                    println!(
+                        "{n:<14} p50 {:8.3} ms  p90 {:8.3}  p99 {:8.3}  max {:8.3}",
+                        s.p50_ms, s.p90_ms, s.p99_ms, s.max_ms
+                    );
+                }
+                println!(
+                    "missed deadlines ({:.1} ms): {} of {} ({:.2}%)",
+                    1e3 / r.hz,
+                    r.missed,
+                    r.requests,
+                    r.missed_share * 100.0
+                );
             }
         }
     }
