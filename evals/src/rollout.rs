@@ -26,6 +26,8 @@ pub struct RolloutConfig {
     pub ensemble: Option<f64>,
     /// Actions executed from each chunk with the queue (the checkpoint's n_action_steps when None).
     pub n_action_steps: Option<usize>,
+    /// The ACT guide's blended re-query loop: (query_freq, temperature).
+    pub blend: Option<(usize, f64)>,
     /// Steps per episode (LeRobot's ALOHA evaluation runs 400).
     pub max_steps: usize,
     /// Videos of the first `videos` episodes, from `video_camera` at `video_size`.
@@ -108,9 +110,13 @@ fn policy_cameras(cams: &CameraShapes) -> Result<(Vec<String>, (usize, usize)), 
 
 /// The execution a rollout config asks for, given the checkpoint's n_action_steps.
 pub fn execution(cfg: &RolloutConfig, default_n_action_steps: usize) -> Execution {
-    match cfg.ensemble {
-        Some(coeff) => Execution::Ensemble { coeff },
-        None => Execution::Queue {
+    match (cfg.ensemble, cfg.blend) {
+        (Some(coeff), _) => Execution::Ensemble { coeff },
+        (None, Some((query_freq, temperature))) => Execution::Blend {
+            query_freq,
+            temperature,
+        },
+        (None, None) => Execution::Queue {
             n_action_steps: cfg.n_action_steps.unwrap_or(default_n_action_steps),
         },
     }

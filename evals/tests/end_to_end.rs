@@ -60,6 +60,7 @@ fn record_train_rollout() {
         seed: 1000,
         ensemble: Some(0.01),
         n_action_steps: None,
+        blend: None,
         max_steps: 40,
         videos: 1,
         video_camera: "top".into(),

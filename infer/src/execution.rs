@@ -25,6 +25,28 @@ pub enum Execution {
 }
 
 impl Execution {
+    /// Whether this execution can run on chunks of `chunk_size` actions.
+    pub fn check(&self, chunk_size: usize) -> Result<(), crate::InferError> {
+        let bad = |m: String| Err(crate::InferError::Observation(m));
+        match *self {
+            Self::Queue { n_action_steps } => {
+                crate::policy::check_n_action_steps(n_action_steps, chunk_size)
+            }
+            Self::Ensemble { coeff } if !coeff.is_finite() => {
+                bad(format!("ensemble coefficient {coeff} is not a number"))
+            }
+            Self::Blend {
+                query_freq,
+                temperature,
+            } if query_freq == 0 || query_freq > chunk_size || !(temperature > 0.0) => {
+                bad(format!(
+                    "query_freq {query_freq} must be in 1..={chunk_size} (every step needs a chunk that covers it) and the temperature {temperature} positive"
+                ))
+            }
+            _ => Ok(()),
+        }
+    }
+
     pub fn describe(&self) -> String {
         match self {
             Self::Queue { n_action_steps } => {

@@ -119,25 +119,18 @@ pub fn execution(
             set.join(" and ")
         )));
     }
-    Ok(Some(match (cfg.ensemble, cfg.blend, cfg.n_action_steps) {
-        (Some(coeff), _, _) => Execution::Ensemble { coeff },
-        (_, Some((query_freq, temperature)), _) => {
-            if query_freq == 0 || query_freq > chunk_size || temperature <= 0.0 {
-                return Err(serve_err(format!(
-                    "--query-freq {query_freq} must be in 1..={chunk_size} and --temperature {temperature} positive"
-                )));
-            }
-            Execution::Blend {
-                query_freq,
-                temperature,
-            }
-        }
-        (_, _, n) => {
-            let n = n.unwrap_or(n_action_steps);
-            crate::policy::check_n_action_steps(n, chunk_size)?;
-            Execution::Queue { n_action_steps: n }
-        }
-    }))
+    let e = match (cfg.ensemble, cfg.blend) {
+        (Some(coeff), _) => Execution::Ensemble { coeff },
+        (_, Some((query_freq, temperature))) => Execution::Blend {
+            query_freq,
+            temperature,
+        },
+        _ => Execution::Queue {
+            n_action_steps: cfg.n_action_steps.unwrap_or(n_action_steps),
+        },
+    };
+    e.check(chunk_size)?;
+    Ok(Some(e))
 }
 
 struct Job {

@@ -429,7 +429,12 @@ mod tests {
         let bytes = encode(&short);
         let e = array(&decode(&bytes).unwrap()).unwrap().unwrap_err();
         assert!(e.contains("needs 8 bytes"), "{e}");
-        assert!(decode(&[0xc1]).is_err());
+        assert!(decode(&[]).is_err());
+        assert!(decode(&[0xdc, 0x00]).is_err(), "a truncated array16 header");
+        assert!(
+            decode(&[0xc4, 0x05, 1, 2]).is_err(),
+            "bin8 shorter than its length"
+        );
         assert!(decode(&[0x90, 0x90]).unwrap_err().contains("follow"));
         // A msgpack array nested deeper than MAX_DEPTH.
         let deep = vec![0x91u8; 40];

@@ -370,8 +370,15 @@ fn bad_input_gets_an_error_and_others_are_served() {
     let ckpt = fixtures().join("policy_state");
     let policy = Policy::load(&ckpt, &Device::flex()).unwrap();
     let mut s = Server::start(&ckpt, &[], tmp.path());
-    // A client that connects and never sends stays open through all of it.
+    // A client that connects and never sends stays open through all of it, and so does one
+    // stalled in the middle of a frame (a header announcing 1000 bytes, 10 of them sent).
     let mut silent = raw_connect(&s.url);
+    let mut stalled = raw_connect(&s.url);
+    if let tungstenite::stream::MaybeTlsStream::Plain(t) = stalled.get_mut() {
+        let mut frame = vec![0x82, 0x80 | 126, 0x03, 0xe8, 1, 2, 3, 4];
+        frame.extend_from_slice(&[0x55; 10]);
+        t.write_all(&frame).unwrap();
+    }
     for (name, frame, want) in bad_frames() {
         let mut ws = raw_connect(&s.url);
         ws.send(frame).unwrap();
@@ -402,6 +409,7 @@ fn bad_input_gets_an_error_and_others_are_served() {
     assert!(http_get(&s.addr(), "/", "").starts_with("HTTP/1.1 426"));
     assert!(http_get(&s.addr(), "/healthz", "").starts_with("HTTP/1.1 200"));
     silent.send(Message::Ping(Vec::new().into())).unwrap();
+    drop(stalled);
     assert!(s.alive(), "{}", s.log());
     assert!(!s.log().contains("panicked"), "{}", s.log());
 }

@@ -40,7 +40,7 @@ def metadata(inputs, chunk, action_dim):
 async def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--preset", choices=PRESETS, default="state-only")
-    ap.add_argument("--port", type=int, default=8100)
+    ap.add_argument("--port", type=int, default=8100, help="0 picks a free port")
     a = ap.parse_args()
     chunk, dim = 100, 14
     meta = metadata(PRESETS[a.preset], chunk, dim)
@@ -59,7 +59,8 @@ async def main():
             await ws.send(packer.pack(reply))
 
     async with server.serve(handler, "127.0.0.1", a.port, compression=None, max_size=None) as s:
-        print(f"listening on ws://127.0.0.1:{a.port}", flush=True)
+        port = next(iter(s.sockets)).getsockname()[1]
+        print(f"listening on ws://127.0.0.1:{port}", flush=True)
         await s.serve_forever()
 
 

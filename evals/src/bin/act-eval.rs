@@ -130,6 +130,12 @@ enum Command {
         /// (default: the checkpoint's n_action_steps).
         #[arg(long, conflicts_with = "ensemble")]
         n_action_steps: Option<usize>,
+        /// The ACT guide's loop: a new chunk every N steps, blended with the stored ones.
+        #[arg(long, conflicts_with_all = ["ensemble", "n_action_steps"])]
+        query_freq: Option<usize>,
+        /// The blend's temperature: weights exp(-age / temperature), the newest chunk weighted most.
+        #[arg(long, default_value_t = 10.0, requires = "query_freq")]
+        temperature: f64,
         /// Videos of the first K episodes.
         #[arg(long, default_value_t = 0)]
         videos: usize,
@@ -235,6 +241,8 @@ fn main() -> Result<()> {
             seed,
             ensemble,
             n_action_steps,
+            query_freq,
+            temperature,
             videos,
             video_size,
             max_steps,
@@ -249,6 +257,7 @@ fn main() -> Result<()> {
                 seed,
                 ensemble,
                 n_action_steps,
+                blend: query_freq.map(|q| (q, temperature)),
                 max_steps,
                 videos,
                 video_camera: "top".into(),
@@ -260,11 +269,14 @@ fn main() -> Result<()> {
                 (_, Some(url)) => {
                     let mut remote = act_infer::remote::connect(url, api_key.as_deref())?;
                     if remote.metadata().mode == ServeMode::Chunk {
-                        let n = remote.metadata().n_action_steps;
-                        remote.set_execution(execution(&cfg, n))?;
-                    } else if ensemble.is_some() || n_action_steps.is_some() {
+                        let m = remote.metadata();
+                        let e = execution(&cfg, m.n_action_steps);
+                        e.check(m.chunk_size)?;
+                        remote.set_execution(e)?;
+                    } else if ensemble.is_some() || n_action_steps.is_some() || query_freq.is_some()
+                    {
                         bail!(
-                            "{url} serves step mode ({}): --ensemble and --n-action-steps apply to a chunk-mode server",
+                            "{url} serves step mode ({}): --ensemble, --n-action-steps and --query-freq apply to a chunk-mode server",
                             remote.execution().describe()
                         );
                     }
@@ -276,8 +288,9 @@ fn main() -> Result<()> {
                     if let Some(n) = n_action_steps {
                         p.set_n_action_steps(n)?;
                     }
-                    let n = p.config.n_action_steps;
-                    p.set_execution(execution(&cfg, n));
+                    let e = execution(&cfg, p.config.n_action_steps);
+                    e.check(p.config.chunk_size)?;
+                    p.set_execution(e);
                     Box::new(p)
                 }
                 (None, None) => bail!("give --checkpoint or --server"),
