@@ -37,6 +37,11 @@ impl ChunkBlender {
         self.step.is_multiple_of(self.query_freq)
     }
 
+    /// How many of the coming steps will not query (0: the next one will, or this one).
+    pub fn ticks_until_chunk(&self) -> usize {
+        (self.query_freq - self.step % self.query_freq) % self.query_freq
+    }
+
     /// The action for this step, given the new chunk when [`Self::needs_chunk`] asked for one.
     /// None when no stored chunk covers the step (a chunk was due and not given).
     pub fn update(&mut self, chunk: Option<Vec<Vec<f32>>>) -> Option<Vec<f32>> {

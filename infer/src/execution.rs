@@ -111,6 +111,15 @@ impl Executor {
         }
     }
 
+    /// How many of the coming ticks will not need a chunk (0: the next one will, or this one).
+    pub fn ticks_until_chunk(&self) -> usize {
+        match &self.state {
+            State::Queue(_, q) => q.len(),
+            State::Ensemble(_) => 0,
+            State::Blend(b) => b.ticks_until_chunk(),
+        }
+    }
+
     /// This tick's action, given the new chunk when [`Self::needs_chunk`] asked for one. None when
     /// a needed chunk was not given.
     pub fn step(&mut self, chunk: Option<Chunk>) -> Option<Vec<f32>> {

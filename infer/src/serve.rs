@@ -87,6 +87,10 @@ pub struct ServeConfig {
     /// A connection silent this long is closed (1000); None keeps it.
     pub idle_timeout: Option<Duration>,
     pub max_frame_pixels: usize,
+    /// Step mode: this many ticks before a connection's executor needs a chunk, the worker runs
+    /// the network once on the current observation and discards the result, so the real chunk
+    /// runs on a warm CPU (0: never).
+    pub warm_ahead: usize,
 }
 
 fn serve_err(message: impl Into<String>) -> InferError {
@@ -136,7 +140,8 @@ pub fn execution(
 struct Job {
     obs: Observation,
     queued: Instant,
-    reply: oneshot::Sender<Result<(Chunk, Timing), String>>,
+    /// None for a warming run, whose result is discarded.
+    reply: Option<oneshot::Sender<Result<(Chunk, Timing), String>>>,
 }
 
 /// Starts the inference workers, each loading the checkpoint on its own thread and warming up;
@@ -189,7 +194,9 @@ fn start_workers(
                             Err("the policy failed on this observation (internal error)".into())
                         }
                     };
-                    let _ = job.reply.send(r);
+                    if let Some(reply) = job.reply {
+                        let _ = reply.send(r);
+                    }
                 }
             })
             .map_err(|e| serve_err(format!("starting an inference worker: {e}")))?;
@@ -214,6 +221,7 @@ struct Shared {
     max_clients: usize,
     clients: AtomicUsize,
     idle_timeout: Option<Duration>,
+    warm_ahead: usize,
 }
 
 impl Shared {
@@ -223,11 +231,20 @@ impl Shared {
             .send(Job {
                 obs,
                 queued: Instant::now(),
-                reply: tx,
+                reply: Some(tx),
             })
             .map_err(|_| "the inference workers have stopped".to_string())?;
         rx.await
             .map_err(|_| "the inference worker dropped the request".to_string())?
+    }
+
+    /// Queues a warming run (see [`ServeConfig::warm_ahead`]); nobody waits for it.
+    fn warm(&self, obs: Observation) {
+        let _ = self.jobs.send(Job {
+            obs,
+            queued: Instant::now(),
+            reply: None,
+        });
     }
 }
 
@@ -267,6 +284,7 @@ pub fn run(cfg: ServeConfig, on_listening: impl FnOnce(SocketAddr)) -> Result<()
         max_clients: cfg.max_clients.max(1),
         clients: AtomicUsize::new(0),
         idle_timeout: cfg.idle_timeout,
+        warm_ahead: cfg.warm_ahead,
     });
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -660,7 +678,7 @@ async fn respond(
                 Some(obs) => {
                     let chunk = match ex.needs_chunk() {
                         true => {
-                            let (chunk, t) = shared.infer(obs).await?;
+                            let (chunk, t) = shared.infer(obs.clone()).await?;
                             timing = t;
                             Some(chunk)
                         }
@@ -668,6 +686,11 @@ async fn respond(
                     };
                     let inferred = chunk.is_some();
                     let a = ex.step(chunk).ok_or("no action for this step")?;
+                    // A CPU idle for the queue's length runs the next chunk up to twice as slow
+                    // (examples/time_idle_chunk.rs): warm it a few ticks ahead.
+                    if shared.warm_ahead > 0 && ex.ticks_until_chunk() + 1 == shared.warm_ahead {
+                        shared.warm(obs);
+                    }
                     Reply::Action(a, inferred)
                 }
             }

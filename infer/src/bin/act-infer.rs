@@ -130,6 +130,11 @@ enum Command {
         /// The largest camera frame accepted, in pixels (frames are resized to the checkpoint's).
         #[arg(long, default_value_t = act_infer::protocol::DEFAULT_MAX_FRAME_PIXELS)]
         max_frame_pixels: usize,
+        /// Step mode: run the network once, result discarded, this many ticks before a
+        /// connection needs its next chunk, so that chunk runs on a warm CPU (0: never). After
+        /// a second idle a chunk can take twice as long.
+        #[arg(long, default_value_t = 2)]
+        warm_ahead: usize,
     },
     /// A closed control loop at a fixed rate against a server: request latency p50/p90/p99/max,
     /// the server's infer time, the overhead (latency minus infer), missed deadlines, the rate.
@@ -296,6 +301,7 @@ fn main() -> Result<()> {
             workers,
             idle_timeout,
             max_frame_pixels,
+            warm_ahead,
         } => {
             set_threads(threads)?;
             let source = match (checkpoint, p) {
@@ -324,6 +330,7 @@ fn main() -> Result<()> {
                 idle_timeout: (idle_timeout > 0)
                     .then(|| std::time::Duration::from_secs(idle_timeout)),
                 max_frame_pixels,
+                warm_ahead,
             };
             act_infer::serve::run(cfg, |addr| {
                 println!("listening on ws://{addr}");
