@@ -16,7 +16,7 @@ py=infer/.client-venv/bin/python
 out=out/bench-serve
 mkdir -p "$out"
 pid=""
-stop() { [ -n "$pid" ] && kill "$pid" 2>/dev/null && wait "$pid" 2>/dev/null; pid=""; }
+stop() { if [ -n "$pid" ]; then kill "$pid" 2>/dev/null || true; wait "$pid" 2>/dev/null || true; fi; pid=""; }
 trap stop EXIT
 # start NAME CMD...: runs a server that prints `listening on URL` first; sets $url.
 start() {
