@@ -40,6 +40,14 @@ pub enum InferError {
     Remote(#[from] remote::RemoteError),
 }
 
+/// A `HxW` size argument (`480x640`), both positive.
+pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let bad = || format!("`{s}`: expected HxW with positive integers, e.g. 480x640");
+    let (h, w) = s.split_once('x').ok_or_else(bad)?;
+    let p = |v: &str| v.parse::<usize>().ok().filter(|x| *x > 0).ok_or_else(bad);
+    Ok((p(h)?, p(w)?))
+}
+
 pub(crate) fn ckpt_err(path: &std::path::Path, message: impl Into<String>) -> InferError {
     InferError::Checkpoint {
         path: path.to_path_buf(),

@@ -121,7 +121,7 @@ fn vision_checkpoint(dir: &Path, size: Option<(usize, usize)>) -> PathBuf {
     names.sort();
     let mut all = read_safetensors_f32(&out.join("model.safetensors")).unwrap();
     for (k, (name, shape)) in names.into_iter().enumerate() {
-        let v = backbone_value(&name, &shape, k);
+        let v = act_model::weights::fixture_backbone_value(&name, &shape, k);
         all.insert(name, (shape, v));
     }
     write_safetensors_f32(&out.join("model.safetensors"), &all, None).unwrap();
@@ -133,25 +133,6 @@ fn vision_checkpoint(dir: &Path, size: Option<(usize, usize)>) -> PathBuf {
         std::fs::write(&p, serde_json::to_string_pretty(&c).unwrap()).unwrap();
     }
     out
-}
-
-fn backbone_value(name: &str, shape: &[usize], k: usize) -> Vec<f32> {
-    let n: usize = shape.iter().product();
-    (0..n)
-        .map(|i| {
-            let s = (0.7 * i as f64 + 1.3 * k as f64).sin();
-            let v = if name.ends_with("running_var") {
-                1.0 + 0.25 * (s + 1.0)
-            } else if name.ends_with("running_mean") || name.ends_with("bias") {
-                0.1 * s
-            } else if shape.len() == 1 {
-                1.0 + 0.1 * s
-            } else {
-                (3.0 / shape[1..].iter().product::<usize>() as f64).sqrt() * s
-            };
-            v as f32
-        })
-        .collect()
 }
 
 fn client_python() -> PathBuf {

@@ -717,3 +717,25 @@ impl Act {
         Ok(dropped)
     }
 }
+
+/// The closed-form ResNet-18 of tests/interop/make_model_fixtures.py's `backbone_value`: the
+/// committed camera fixtures leave the backbone out of their weight files (45 MB) and the tests
+/// regenerate it. `k` is the tensor's position among the sorted `model.backbone.*` names.
+pub fn fixture_backbone_value(name: &str, shape: &[usize], k: usize) -> Vec<f32> {
+    let n: usize = shape.iter().product();
+    (0..n)
+        .map(|i| {
+            let s = (0.7 * i as f64 + 1.3 * k as f64).sin();
+            let v = if name.ends_with("running_var") {
+                1.0 + 0.25 * (s + 1.0)
+            } else if name.ends_with("running_mean") || name.ends_with("bias") {
+                0.1 * s
+            } else if shape.len() == 1 {
+                1.0 + 0.1 * s
+            } else {
+                (3.0 / shape[1..].iter().product::<usize>() as f64).sqrt() * s
+            };
+            v as f32
+        })
+        .collect()
+}

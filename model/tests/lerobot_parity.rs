@@ -86,26 +86,6 @@ fn rel(a: &[f32], b: &[f32]) -> f64 {
     num / den.max(1e-12)
 }
 
-/// The closed-form backbone of make_model_fixtures.py's `backbone_value`.
-fn backbone_value(name: &str, shape: &[usize], k: usize) -> Vec<f32> {
-    let n: usize = shape.iter().product();
-    (0..n)
-        .map(|i| {
-            let s = (0.7 * i as f64 + 1.3 * k as f64).sin();
-            let v = if name.ends_with("running_var") {
-                1.0 + 0.25 * (s + 1.0)
-            } else if name.ends_with("running_mean") || name.ends_with("bias") {
-                0.1 * s
-            } else if shape.len() == 1 {
-                1.0 + 0.1 * s
-            } else {
-                (3.0 / shape[1..].iter().product::<usize>() as f64).sqrt() * s
-            };
-            v as f32
-        })
-        .collect()
-}
-
 /// LeRobot's full state dict for `case`: the fixture file, plus the generated backbone.
 fn weights_file(case: &str, model: &Act, dir: &Path) -> PathBuf {
     let src = fixture(case).join("model.safetensors");
@@ -120,7 +100,7 @@ fn weights_file(case: &str, model: &Act, dir: &Path) -> PathBuf {
         .map(|(k, (s, _))| (k, s))
         .collect();
     for (k, (name, shape)) in names.into_iter().enumerate() {
-        let v = backbone_value(&name, &shape, k);
+        let v = act_model::weights::fixture_backbone_value(&name, &shape, k);
         all.insert(name, (shape, v));
     }
     let path = dir.join("full.safetensors");

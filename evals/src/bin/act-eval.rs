@@ -90,7 +90,7 @@ enum Command {
         #[arg(long, value_delimiter = ',')]
         cameras: Vec<String>,
         /// Camera size HxW.
-        #[arg(long, default_value = "480x640", value_parser = parse_size)]
+        #[arg(long, default_value = "480x640", value_parser = act_infer::parse_size)]
         size: (usize, usize),
         #[arg(long, value_enum, default_value = "stock")]
         quality: QualityArg,
@@ -139,7 +139,7 @@ enum Command {
         /// Videos of the first K episodes.
         #[arg(long, default_value_t = 0)]
         videos: usize,
-        #[arg(long, default_value = "240x320", value_parser = parse_size)]
+        #[arg(long, default_value = "240x320", value_parser = act_infer::parse_size)]
         video_size: (usize, usize),
         #[arg(long, default_value_t = 400)]
         max_steps: usize,
@@ -154,19 +154,6 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-}
-
-fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (h, w) = s
-        .split_once('x')
-        .ok_or_else(|| format!("`{s}`: expected HxW, e.g. 480x640"))?;
-    let p = |v: &str| {
-        v.parse::<usize>()
-            .ok()
-            .filter(|x| *x > 0)
-            .ok_or_else(|| format!("`{s}`: expected HxW with positive integers"))
-    };
-    Ok((p(h)?, p(w)?))
 }
 
 fn device(d: DeviceArg) -> Result<Device> {

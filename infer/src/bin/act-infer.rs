@@ -148,7 +148,7 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         clients: usize,
         /// Send camera frames of this size (HxW, uint8; the server resizes): e.g. 480x640.
-        #[arg(long, value_parser = parse_size)]
+        #[arg(long, value_parser = act_infer::parse_size)]
         frame_size: Option<(usize, usize)>,
         #[arg(long, env = "ACT_INFER_API_KEY")]
         api_key: Option<String>,
@@ -156,19 +156,6 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-}
-
-fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (h, w) = s
-        .split_once('x')
-        .ok_or_else(|| format!("`{s}`: expected HxW, e.g. 480x640"))?;
-    let p = |v: &str| {
-        v.parse::<usize>()
-            .ok()
-            .filter(|&n| n > 0)
-            .ok_or_else(|| format!("`{s}`: expected HxW, e.g. 480x640"))
-    };
-    Ok((p(h)?, p(w)?))
 }
 
 fn set_threads(threads: Option<usize>) -> Result<usize> {
