@@ -1,5 +1,6 @@
 //! The policy: a checkpoint loaded for control. Observations come in robot units (joint state,
-//! optional environment state, uint8 HxWx3 camera images); actions go out in robot units.
+//! optional environment state, camera images as uint8 HxWx3 or float 3xHxW in [0, 1], of any
+//! size); actions go out in robot units, one a tick through the [`Executor`].
 
 use std::collections::BTreeMap;
 use std::path::Path;

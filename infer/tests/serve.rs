@@ -161,6 +161,7 @@ fn openpi_check(url: &str, case: &str, encoding: &str) {
         String::from_utf8_lossy(&out.stderr)
     );
     let r: serde_json::Value = serde_json::from_str(text.trim()).unwrap();
+    eprintln!("{r}");
     assert!(r["max_abs_diff"].as_f64().unwrap() <= 1e-4, "{r}");
 }
 
