@@ -32,7 +32,7 @@ fi
 stamp "checking the dataset"
 "$bin/act-data" info "$ds"
 "$bin/act-data" audit "$ds" --expected-fps 50 --expected-frames 400
-"$bin/act-data" validate "$ds" || echo "(validate flags the dimensions above: see docs/simulation.md)"
+"$bin/act-data" validate "$ds"
 
 # 2. Training: resume an unfinished run, skip a finished one.
 steps=${MAIN_JOB_STEPS:-$(sed -n 's/^steps = \([0-9]*\)/\1/p' configs/aloha_sim_state.toml)}

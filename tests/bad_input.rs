@@ -152,7 +152,7 @@ fn missing_stats_entry_is_an_error_not_a_pass_through() {
     stats.as_object_mut().unwrap().remove("action");
     std::fs::write(&p, serde_json::to_string(&stats).unwrap()).unwrap();
     let ds = LeRobotDataset::open(&dir).unwrap();
-    let e = act_data::validate::check(&ds, "action")
+    let e = act_data::validate::check(&ds, "action", false)
         .unwrap_err()
         .to_string();
     assert!(e.contains("stats.json") && e.contains("`action`"), "{e}");

@@ -24,6 +24,7 @@ pub fn render(
     audit: &AuditReport,
     chunk: &ChunkConfig,
     tasks: &[String],
+    notes: &[String],
 ) -> String {
     let mut s = String::new();
     let _ = writeln!(
@@ -37,6 +38,13 @@ pub fn render(
         env!("CARGO_PKG_VERSION"),
         info.codebase_version
     );
+    if !notes.is_empty() {
+        let _ = writeln!(s, "## Processing\n");
+        for n in notes {
+            let _ = writeln!(s, "- {n}");
+        }
+        let _ = writeln!(s);
+    }
     let _ = writeln!(s, "## Contents\n");
     let _ = writeln!(s, "| | |\n|---|---|");
     let _ = writeln!(

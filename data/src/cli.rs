@@ -126,8 +126,11 @@ pub fn validate_text(r: &Report) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "normalization check of `{}` over {} frames (stored stats)",
-        r.feature, r.frames
+        "normalization check of `{}` over {} frames of {} episodes (stored stats{})",
+        r.feature,
+        r.frames,
+        r.episodes,
+        if r.strict { ", strict" } else { "" }
     );
     let _ = writeln!(
         s,
@@ -135,29 +138,41 @@ pub fn validate_text(r: &Report) -> String {
         "dim", "name", "mean", "std", "in ±3σ"
     );
     for d in &r.dims {
+        let verdict = if !d.pass {
+            format!("FAIL: {}", d.reasons.join("; "))
+        } else if d.warnings.is_empty() {
+            "ok".to_string()
+        } else {
+            format!("ok, {}", d.warnings.join("; "))
+        };
         let _ = writeln!(
             s,
-            "{:>4} {:<16} {:>+9.4} {:>8.4} {:>8.2}%  {}",
+            "{:>4} {:<16} {:>+9.4} {:>8.4} {:>8.2}%  {verdict}",
             d.dim,
             d.name.as_deref().unwrap_or(""),
             d.mean,
             d.std,
             d.within_3 * 100.0,
-            if d.pass {
-                "ok".to_string()
-            } else {
-                format!("FAIL: {}", d.reasons.join("; "))
-            }
         );
     }
     let failed = r.dims.iter().filter(|d| !d.pass).count();
+    let heavy = r.dims.iter().filter(|d| d.heavy_tailed).count();
+    if !r.outlier_episodes.is_empty() {
+        let _ = writeln!(
+            s,
+            "outlier episodes: {:?}; `act-data validate DATASET --fix OUT --reject-outliers` writes a copy without them",
+            r.outlier_episodes
+        );
+    }
     let _ = writeln!(
         s,
         "{}",
-        if r.pass {
-            "PASS".to_string()
-        } else {
-            format!("FAIL ({failed} of {} dimensions)", r.dims.len())
+        match (r.pass, heavy) {
+            (true, 0) => "PASS".to_string(),
+            (true, h) => format!(
+                "PASS ({h} heavy-tailed dimensions, kept: see their notes)"
+            ),
+            (false, _) => format!("FAIL ({failed} of {} dimensions)", r.dims.len()),
         }
     );
     s

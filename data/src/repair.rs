@@ -140,13 +140,34 @@ fn decide(a: &crate::audit::EpisodeAudit, cfg: &AuditConfig) -> std::result::Res
 }
 
 /// The source's own features, for a writer.
-fn writer_features(ds: &LeRobotDataset) -> IndexMap<String, Feature> {
+pub(crate) fn writer_features(ds: &LeRobotDataset) -> IndexMap<String, Feature> {
     ds.info
         .features
         .iter()
         .filter(|(k, f)| !DEFAULT_FEATURES.contains(&k.as_str()) && f.dtype != Dtype::String)
         .map(|(k, f)| (k.clone(), f.clone()))
         .collect()
+}
+
+/// How the source stores its cameras: PNG in the parquet (LeRobot's `image` dtype) or video.
+pub(crate) fn image_storage(ds: &LeRobotDataset) -> ImageStorage {
+    if ds.info.features.values().any(|f| f.dtype == Dtype::Image) {
+        ImageStorage::Png
+    } else {
+        ImageStorage::Video
+    }
+}
+
+/// Episode `e` as recorded, timestamps included.
+pub(crate) fn copy_episode(ds: &LeRobotDataset, e: usize) -> Result<EpisodeData> {
+    let ep = &ds.episodes[e];
+    let t0 = ds.timestamp[ep.dataset_from_index] as f64;
+    let grid: Vec<f64> = (ep.dataset_from_index..ep.dataset_to_index)
+        .map(|i| ds.timestamp[i] as f64 - t0)
+        .collect();
+    let (mut data, _) = resample_episode(ds, e, &grid, true)?;
+    data.timestamps = Some(grid.iter().map(|&t| t as f32).collect());
+    Ok(data)
 }
 
 /// Rebuilds one episode on the time grid `grid` (seconds from the episode start).
@@ -245,11 +266,7 @@ pub fn repair(
     }
     let mut wc = WriterConfig::new(fps, writer_features(ds));
     wc.robot_type = ds.info.robot_type.clone();
-    wc.image_storage = if ds.info.features.values().any(|f| f.dtype == Dtype::Image) {
-        ImageStorage::Png
-    } else {
-        ImageStorage::Video
-    };
+    wc.image_storage = image_storage(ds);
     let mut writer = DatasetWriter::create(out, wc)?;
     let mut entries = Vec::new();
     let mut next = 0;
@@ -278,24 +295,14 @@ pub fn repair(
             match decide(a, cfg) {
                 Err(reason) => Outcome::Rejected { reason },
                 Ok(fill) => {
-                    let m = ep.length + if fill { a.dropped_frames } else { 0 };
-                    let grid: Vec<f64> = if fill {
-                        (0..m).map(|k| k as f64 / fps).collect()
-                    } else {
-                        let t0 = ds.timestamp[ep.dataset_from_index] as f64;
-                        (ep.dataset_from_index..ep.dataset_to_index)
-                            .map(|i| ds.timestamp[i] as f64 - t0)
-                            .collect()
-                    };
-                    let (mut data, inserted) = resample_episode(ds, e, &grid, true)?;
-                    if !fill {
-                        // Kept as recorded, timestamps included.
-                        data.timestamps = Some(grid.iter().map(|&t| t as f32).collect());
-                    }
-                    writer.add_episode(data)?;
                     if fill {
+                        let m = ep.length + a.dropped_frames;
+                        let grid: Vec<f64> = (0..m).map(|k| k as f64 / fps).collect();
+                        let (data, inserted) = resample_episode(ds, e, &grid, true)?;
+                        writer.add_episode(data)?;
                         Outcome::Repaired { inserted }
                     } else {
+                        writer.add_episode(copy_episode(ds, e)?)?;
                         Outcome::Kept
                     }
                 }

@@ -57,6 +57,8 @@ pub struct WriterConfig {
     pub video_files_size_in_mb: f64,
     /// The chunking the dataset card recommends (LeRobot ACT's defaults).
     pub chunk: ChunkConfig,
+    /// What was done to the data, for the dataset card (where it came from, what was fixed).
+    pub notes: Vec<String>,
 }
 
 impl WriterConfig {
@@ -71,6 +73,7 @@ impl WriterConfig {
             data_files_size_in_mb: DEFAULT_DATA_FILE_SIZE_MB,
             video_files_size_in_mb: DEFAULT_VIDEO_FILE_SIZE_MB,
             chunk: ChunkConfig::default(),
+            notes: Vec::new(),
         }
     }
 }
@@ -634,6 +637,7 @@ impl DatasetWriter {
             &self.audit(),
             &self.config.chunk,
             &self.tasks,
+            &self.config.notes,
         );
         write_atomic(&root.join("README.md"), card.as_bytes())?;
         crate::table::write_parquet(&root.join("meta/tasks.parquet"), &tasks_batch(&self.tasks)?)?;

@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 use act_data::chunk::ChunkConfig;
-use act_data::cli;
+use act_data::{cli, validate};
 
 #[derive(Parser)]
 #[command(
@@ -40,13 +40,33 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Check the stored stats normalize the actions: per dimension mean within 0.01 of 0, std within
-    /// 0.05 of 1, 99.7% within [-3, 3]. Exits non-zero on failure.
+    /// Check the stored stats normalize the actions: per dimension mean within 0.01 of 0 and std
+    /// within 0.05 of 1 (else the stats are stale), no NaN or inf, no constant dimension, and the
+    /// playbook's 3σ screen (99.7% within [-3, 3]). A dimension under 99.7% fails when its tail is
+    /// concentrated in a few episodes (they are named as outliers), and passes with a heavy-tail
+    /// warning when the tail is spread over most episodes. Exits 1 on failure.
+    #[command(
+        after_help = "Outlier episodes: the fewest episodes holding more than half of a \
+        dimension's values beyond 3σ, when they are at most 10% of the episodes; or an episode \
+        whose share of frames beyond 3σ is at least 5 times the median episode's and at least 2%."
+    )]
     Validate {
         dataset: PathBuf,
         /// Feature to check.
         #[arg(long, default_value = "action")]
         feature: String,
+        /// The playbook's literal rule: any dimension under 99.7% within [-3, 3] fails.
+        #[arg(long)]
+        strict: bool,
+        /// Write a fixed copy of the dataset here (with --reject-outliers or --clip).
+        #[arg(long, requires = "fix_mode")]
+        fix: Option<PathBuf>,
+        /// With --fix: leave out the outlier episodes.
+        #[arg(long, group = "fix_mode", requires = "fix")]
+        reject_outliers: bool,
+        /// With --fix: clip the feature to ±K σ of the stored statistics.
+        #[arg(long, group = "fix_mode", requires = "fix", value_name = "K")]
+        clip: Option<f64>,
         #[arg(long)]
         json: bool,
     },
@@ -185,16 +205,42 @@ fn run(args: Args) -> Result<ExitCode> {
         Command::Validate {
             dataset,
             feature,
+            strict,
+            fix,
+            reject_outliers,
+            clip,
             json,
         } => {
             let ds = cli::open(&dataset)?;
-            let report = act_data::validate::check(&ds, &feature)?;
+            let report = act_data::validate::check(&ds, &feature, strict)?;
+            let fixed = match (fix, reject_outliers, clip) {
+                (Some(out), true, _) => Some(validate::fix(
+                    &ds,
+                    &report,
+                    validate::Fix::RejectOutliers,
+                    &out,
+                )?),
+                (Some(out), false, Some(k)) => {
+                    Some(validate::fix(&ds, &report, validate::Fix::Clip(k), &out)?)
+                }
+                _ => None,
+            };
             if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
+                let mut v = serde_json::to_value(&report)?;
+                v["fix"] = serde_json::to_value(&fixed)?;
+                println!("{}", serde_json::to_string_pretty(&v)?);
             } else {
                 print!("{}", cli::validate_text(&report));
+                if let Some(f) = &fixed {
+                    println!(
+                        "wrote {} ({} episodes; {})",
+                        f.output.display(),
+                        f.episodes_written,
+                        f.note
+                    );
+                }
             }
-            if !report.pass {
+            if !report.pass && fixed.is_none() {
                 return Ok(ExitCode::from(1));
             }
         }
