@@ -140,6 +140,7 @@ pub fn plot_chunks(
             .configure_mesh()
             .x_labels(6)
             .y_labels(4)
+            .y_label_formatter(&|v| tick_label(*v))
             .label_style(("sans-serif", 11))
             .draw()
             .map_err(|e| plot_err(out, e))?;
@@ -176,4 +177,32 @@ pub fn plot_chunks(
     }
     root.present().map_err(|e| plot_err(out, e))?;
     Ok(())
+}
+
+/// An axis tick as a person writes it: at most 4 significant digits, no trailing zeros
+/// (plotters' default prints the float's full expansion, e.g. `0.6000000000000001`).
+pub fn tick_label(v: f64) -> String {
+    if v == 0.0 || !v.is_finite() {
+        return format!("{v}");
+    }
+    let digits = (3 - v.abs().log10().floor() as i32).clamp(0, 8) as usize;
+    let s = format!("{v:.digits$}");
+    if s.contains('.') {
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        s
+    }
+}
+
+#[cfg(test)]
+mod tick_tests {
+    #[test]
+    fn ticks_read_as_written() {
+        use super::tick_label;
+        assert_eq!(tick_label(0.6000000000000001), "0.6");
+        assert_eq!(tick_label(0.012345), "0.01235");
+        assert_eq!(tick_label(1500.0), "1500");
+        assert_eq!(tick_label(-2.5), "-2.5");
+        assert_eq!(tick_label(0.0), "0");
+    }
 }

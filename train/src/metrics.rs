@@ -134,6 +134,10 @@ pub fn plot_loss(records: &[Record], out: &Path, title: &str) -> Result<(), Trai
         .configure_mesh()
         .x_desc("step")
         .y_desc("loss")
+        .x_label_formatter(&|v| act_data::plot::tick_label(*v))
+        .y_label_formatter(&|v| act_data::plot::tick_label(*v))
+        // On the log scale plotters' default light lines crowd into a grey band at each decade.
+        .y_max_light_lines(1)
         .draw()
         .map_err(|e| err(&e))?;
     for (name, pts, color) in lines {
