@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
-# Installs the MuJoCo ALOHA simulator into evals/sim/.venv (git-ignored): gym-aloha 0.1.5 with
+# Installs the MuJoCo ALOHA simulator into evals/sim/.venv (git-ignored; ACT_SIM_VENV=DIR puts it
+# elsewhere, e.g. ~/.local/share/act-rs/sim-venv, where act-eval also looks): gym-aloha 0.1.5 with
 # mujoco 3.8.1 and dm-control 1.0.41, pinned (a plain `pip install mujoco` now gives 4.x), plus
 # the Debian packages headless EGL rendering needs. Idempotent: a second run only checks.
 set -euo pipefail
 cd "$(dirname "$0")"
-VENV=sim/.venv
+VENV=${ACT_SIM_VENV:-sim/.venv}
 PY=${ACT_SIM_PYTHON:-python3}
 
 # Headless rendering (MUJOCO_GL=egl) through Mesa; a Python that can make virtualenvs.

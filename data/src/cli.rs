@@ -169,9 +169,7 @@ pub fn validate_text(r: &Report) -> String {
         "{}",
         match (r.pass, heavy) {
             (true, 0) => "PASS".to_string(),
-            (true, h) => format!(
-                "PASS ({h} heavy-tailed dimensions, kept: see their notes)"
-            ),
+            (true, h) => format!("PASS ({h} heavy-tailed dimensions, kept: see their notes)"),
             (false, _) => format!("FAIL ({failed} of {} dimensions)", r.dims.len()),
         }
     );

@@ -133,22 +133,51 @@ pub struct SimConfig {
 }
 
 impl SimConfig {
-    /// `ACT_SIM_PYTHON`, else evals/sim/.venv/bin/python in this source tree.
+    /// The simulator's Python, looked for as an installed tool would: `ACT_SIM_PYTHON`; a
+    /// `sim-venv/` beside the binary; the user's data directory
+    /// (`$XDG_DATA_HOME/act-rs/sim-venv`, by default `~/.local/share/act-rs/sim-venv`); then
+    /// evals/sim/.venv of the source tree the binary was built from. `evals/setup-sim.sh`
+    /// creates it (`ACT_SIM_VENV=DIR` puts it elsewhere).
     pub fn discover() -> Result<Self, EvalError> {
-        let python = std::env::var_os("ACT_SIM_PYTHON")
-            .map(PathBuf::from)
-            .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("sim/.venv/bin/python"));
-        if !python.exists() {
-            return Err(EvalError::Invalid(format!(
-                "{}: no simulator Python; run `bash evals/setup-sim.sh` (or point ACT_SIM_PYTHON at a Python with gym-aloha 0.1.5)",
-                python.display()
-            )));
-        }
+        let candidates = Self::candidates();
+        let python = candidates.iter().find(|p| p.exists()).cloned().ok_or_else(|| {
+            let tried: Vec<String> = candidates.iter().map(|p| p.display().to_string()).collect();
+            EvalError::Invalid(format!(
+                "no simulator Python (looked at {}). Install it with `bash evals/setup-sim.sh` in an act-rs checkout, \
+                 or `ACT_SIM_VENV=~/.local/share/act-rs/sim-venv bash evals/setup-sim.sh` for a location that outlives the checkout, \
+                 or point ACT_SIM_PYTHON at a Python with gym-aloha 0.1.5, mujoco 3.8.1 and dm-control 1.0.41",
+                tried.join(", ")
+            ))
+        })?;
         Ok(Self {
             python,
             timeout: Duration::from_secs(60),
             startup_timeout: Duration::from_secs(180),
         })
+    }
+
+    fn candidates() -> Vec<PathBuf> {
+        if let Some(p) = std::env::var_os("ACT_SIM_PYTHON") {
+            return vec![PathBuf::from(p)];
+        }
+        let venv_python = |dir: PathBuf| dir.join("bin/python");
+        let mut c = Vec::new();
+        if let Some(dir) = std::env::current_exe()
+            .ok()
+            .and_then(|e| e.parent().map(Path::to_path_buf))
+        {
+            c.push(venv_python(dir.join("sim-venv")));
+        }
+        let data = std::env::var_os("XDG_DATA_HOME")
+            .map(PathBuf::from)
+            .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".local/share")));
+        if let Some(d) = data {
+            c.push(venv_python(d.join("act-rs/sim-venv")));
+        }
+        c.push(venv_python(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("sim/.venv"),
+        ));
+        c
     }
 }
 
