@@ -140,6 +140,7 @@ pub fn plot_chunks(
             .configure_mesh()
             .x_labels(6)
             .y_labels(4)
+            .x_label_formatter(&|v| tick_label(*v))
             .y_label_formatter(&|v| tick_label(*v))
             .label_style(("sans-serif", 11))
             .draw()
