@@ -101,7 +101,7 @@ pub fn info_text(ds: &LeRobotDataset) -> String {
 /// Statistics of every feature; camera frames are decoded one episode at a time.
 pub fn compute_stats(ds: &LeRobotDataset) -> Result<DatasetStats> {
     let frames = DirectFrames::new(ds, None);
-    crate::stats::compute(ds, &frames)
+    crate::dataset_stats::compute(ds, &frames)
 }
 
 pub fn stats_text(stats: &DatasetStats) -> String {

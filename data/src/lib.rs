@@ -3,14 +3,15 @@
 //! - [`LeRobotDataset`] reads v3.0 and v2.1 datasets (metadata, the frame table, camera frames
 //!   from mp4 through ffmpeg or from PNG inside the parquet).
 //! - [`writer::DatasetWriter`] writes v3.0 datasets from episodes held in memory.
-//! - [`stats`] computes and stores normalization statistics the way LeRobot does.
+//! - [`stats`] holds normalization statistics in LeRobot's format; [`dataset_stats`] computes them
+//!   for a dataset the way LeRobot does.
 //! - [`chunk`] and [`sample`] build the training sample of a frame: observations, the action chunk
 //!   and `action_is_pad`, under LeRobot's batch key names.
 //! - [`cache::FrameCache`] decodes camera frames once into a memory-mapped store.
 //! - [`batch::BatchLoader`] stacks samples into batches on worker threads, in a seeded order.
 //! - [`audit`] checks timestamps (jitter, gaps, counts, drift); [`repair`] fixes or rejects
 //!   episodes into a new dataset; `aloha` (feature `hdf5`) imports ALOHA HDF5 episodes; [`card`]
-//!   writes the dataset card.
+//!   writes the dataset card; [`validate`] judges the normalized actions.
 
 #[cfg(feature = "hdf5")]
 pub mod aloha;
@@ -21,6 +22,7 @@ pub mod card;
 pub mod chunk;
 pub mod cli;
 pub mod dataset;
+pub mod dataset_stats;
 pub mod error;
 pub mod info;
 pub mod plot;
