@@ -60,6 +60,12 @@ stop
 start serve-step-ens-96 "$bin" serve --preset aloha96x128 --port 0 --threads "$threads" --mode step --ensemble 0.01
 run step-ensemble-96x128 50
 stop
+start serve-step-pf-state "$bin" serve --preset state-only --port 0 --threads "$threads" --mode step --prefetch 1
+run step-prefetch-state-only 50
+stop
+start serve-step-pf-96 "$bin" serve --preset aloha96x128 --port 0 --threads "$threads" --mode step --prefetch 2
+run step-prefetch-96x128 50
+stop
 start echo-state "$py" tests/interop/echo_server.py --preset state-only --port 0
 run python-echo-state-only 50
 stop
@@ -75,7 +81,8 @@ inproc = {p: j(f"inprocess-{p}") for p in ["state-only", "aloha96x128", "aloha"]
 print(f"in-process chunk median: " + ", ".join(f"{p} {r['chunk']['median_ms']:.2f} ms (p99 {r['chunk']['p99_ms']:.2f})" for p, r in inproc.items()))
 print(f"{'run':28}{'Hz':>5}{'reqs':>6}{'lat p50':>9}{'p99':>8}{'max':>8}{'infer p50':>10}{'ovh p50':>9}{'ovh p99':>9}{'missed':>8}{'rate':>7}")
 for n in ["chunk-state-only", "python-echo-state-only", "chunk-aloha-480x640", "python-echo-480x640",
-          "step-queue-state-only", "step-ensemble-state-only", "step-queue-96x128", "step-ensemble-96x128"]:
+          "step-queue-state-only", "step-ensemble-state-only", "step-queue-96x128", "step-ensemble-96x128",
+          "step-prefetch-state-only", "step-prefetch-96x128"]:
     r = j(n)
     print(f"{n:28}{r['hz']:5.0f}{r['requests']:6d}{r['latency']['p50_ms']:9.3f}{r['latency']['p99_ms']:8.3f}"
           f"{r['latency']['max_ms']:8.2f}{r['infer']['p50_ms']:10.3f}{r['overhead']['p50_ms']:9.3f}"

@@ -54,6 +54,8 @@ pub struct Metadata {
     pub cameras: CameraShapes,
     pub max_message_bytes: usize,
     pub max_frame_pixels: usize,
+    /// Step mode: actions left when the next chunk is predicted ahead (0: LeRobot's queue).
+    pub prefetch: usize,
 }
 
 /// The largest frame a policy's observation needs: every camera at up to `max_frame_pixels` as
@@ -171,6 +173,7 @@ impl Metadata {
                 "max_frame_pixels",
                 Value::from(self.max_frame_pixels as u64),
             ),
+            ("prefetch", Value::from(self.prefetch as u64)),
         ])
     }
 
@@ -258,6 +261,10 @@ impl Metadata {
             cameras,
             max_message_bytes: uint(wire::get(m, "max_message_bytes"), "max_message_bytes")?,
             max_frame_pixels: uint(wire::get(m, "max_frame_pixels"), "max_frame_pixels")?,
+            prefetch: match wire::get(m, "prefetch") {
+                None => 0,
+                v => uint(v, "prefetch")?,
+            },
         })
     }
 }

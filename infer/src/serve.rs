@@ -91,6 +91,11 @@ pub struct ServeConfig {
     /// the network once on the current observation and discards the result, so the real chunk
     /// runs on a warm CPU (0: never).
     pub warm_ahead: usize,
+    /// Step mode with the action queue: when this many actions remain, predict the next chunk
+    /// from the current observation in the background and continue from its matching action
+    /// when the queue runs out, so no tick waits for the network (0: LeRobot's queue, which
+    /// predicts when the queue is empty, on the observation of that tick).
+    pub prefetch: usize,
 }
 
 fn serve_err(message: impl Into<String>) -> InferError {
@@ -134,6 +139,23 @@ pub fn execution(
         },
     };
     e.check(chunk_size)?;
+    if cfg.prefetch > 0 {
+        match e {
+            Execution::Queue { n_action_steps }
+                if cfg.prefetch < n_action_steps && cfg.prefetch + 1 < chunk_size => {}
+            Execution::Queue { n_action_steps } => {
+                return Err(serve_err(format!(
+                    "--prefetch {} must be below n_action_steps {n_action_steps} (and chunk_size {chunk_size} - 1)",
+                    cfg.prefetch
+                )));
+            }
+            _ => {
+                return Err(serve_err(
+                    "--prefetch applies to the action queue (not --ensemble or --query-freq)",
+                ));
+            }
+        }
+    }
     Ok(Some(e))
 }
 
@@ -209,6 +231,11 @@ fn start_workers(
     Ok((jobs, config, cameras))
 }
 
+async fn wait(rx: Pending) -> Result<(Chunk, Timing), String> {
+    rx.await
+        .map_err(|_| "the inference worker dropped the request".to_string())?
+}
+
 fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
@@ -222,10 +249,14 @@ struct Shared {
     clients: AtomicUsize,
     idle_timeout: Option<Duration>,
     warm_ahead: usize,
+    prefetch: usize,
 }
 
+type Pending = oneshot::Receiver<Result<(Chunk, Timing), String>>;
+
 impl Shared {
-    async fn infer(&self, obs: Observation) -> Result<(Chunk, Timing), String> {
+    /// Queues `obs` for an inference worker; the receiver gets the chunk.
+    fn submit(&self, obs: Observation) -> Result<Pending, String> {
         let (tx, rx) = oneshot::channel();
         self.jobs
             .send(Job {
@@ -234,8 +265,11 @@ impl Shared {
                 reply: Some(tx),
             })
             .map_err(|_| "the inference workers have stopped".to_string())?;
-        rx.await
-            .map_err(|_| "the inference worker dropped the request".to_string())?
+        Ok(rx)
+    }
+
+    async fn infer(&self, obs: Observation) -> Result<(Chunk, Timing), String> {
+        wait(self.submit(obs)?).await
     }
 
     /// Queues a warming run (see [`ServeConfig::warm_ahead`]); nobody waits for it.
@@ -275,6 +309,7 @@ pub fn run(cfg: ServeConfig, on_listening: impl FnOnce(SocketAddr)) -> Result<()
         ),
         cameras,
         max_frame_pixels: cfg.max_frame_pixels,
+        prefetch: cfg.prefetch,
     };
     let shared = Arc::new(Shared {
         metadata_frame: crate::wire::encode(&meta.to_value()),
@@ -285,6 +320,7 @@ pub fn run(cfg: ServeConfig, on_listening: impl FnOnce(SocketAddr)) -> Result<()
         clients: AtomicUsize::new(0),
         idle_timeout: cfg.idle_timeout,
         warm_ahead: cfg.warm_ahead,
+        prefetch: cfg.prefetch,
     });
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -577,10 +613,10 @@ async fn session(ws: &mut Ws, peer: SocketAddr, shared: &Shared, mut stop: watch
     if !send(ws, shared.metadata_frame.clone()).await {
         return;
     }
-    let mut executor = shared
-        .meta
-        .execution
-        .map(|e| Executor::new(e, shared.meta.chunk_size));
+    let mut executor = shared.meta.execution.map(|e| Step {
+        executor: Executor::new(e, shared.meta.chunk_size),
+        prefetched: None,
+    });
     let mut prev_total = None;
     loop {
         if *stop.borrow() {
@@ -651,44 +687,67 @@ async fn session(ws: &mut Ws, peer: SocketAddr, shared: &Shared, mut stop: watch
     }
 }
 
+/// A step-mode connection's state: its executor, and the chunk being predicted ahead
+/// ([`ServeConfig::prefetch`]).
+struct Step {
+    executor: Executor,
+    prefetched: Option<Pending>,
+}
+
 /// One request: decode, check, infer (or step the connection's executor), encode the reply.
 async fn respond(
     frame: &[u8],
     shared: &Shared,
-    executor: Option<&mut Executor>,
+    step: Option<&mut Step>,
     prev_total_ms: Option<f64>,
 ) -> Result<Vec<u8>, String> {
     let t0 = Instant::now();
     let req = protocol::decode_request(frame, &shared.meta)?;
     let decode_ms = ms(t0.elapsed());
     let mut timing = Timing::default();
-    let reply = match (executor, req.observation) {
+    let reply = match (step, req.observation) {
         (None, None) => Reply::Reset,
         (None, Some(obs)) => {
             let (chunk, t) = shared.infer(obs).await?;
             timing = t;
             Reply::Chunk(chunk)
         }
-        (Some(ex), obs) => {
+        (Some(st), obs) => {
             if req.reset {
-                ex.reset();
+                st.executor.reset();
+                st.prefetched = None;
             }
+            let ex = &mut st.executor;
             match obs {
                 None => Reply::Reset,
                 Some(obs) => {
-                    let chunk = match ex.needs_chunk() {
-                        true => {
+                    let chunk = match (ex.needs_chunk(), st.prefetched.take()) {
+                        (false, p) => {
+                            st.prefetched = p;
+                            None
+                        }
+                        // Predicted `prefetch + 1` ticks ago: this tick is its action there.
+                        (true, Some(p)) => {
+                            let (chunk, t) = wait(p).await?;
+                            timing = t;
+                            Some(chunk.into_iter().skip(shared.prefetch + 1).collect())
+                        }
+                        (true, None) => {
                             let (chunk, t) = shared.infer(obs.clone()).await?;
                             timing = t;
                             Some(chunk)
                         }
-                        false => None,
                     };
                     let inferred = chunk.is_some();
                     let a = ex.step(chunk).ok_or("no action for this step")?;
-                    // A CPU idle for the queue's length runs the next chunk up to twice as slow
-                    // (examples/time_idle_chunk.rs): warm it a few ticks ahead.
-                    if shared.warm_ahead > 0 && ex.ticks_until_chunk() + 1 == shared.warm_ahead {
+                    let ahead = ex.ticks_until_chunk() + 1;
+                    if shared.prefetch > 0 {
+                        if st.prefetched.is_none() && ex.ticks_until_chunk() == shared.prefetch {
+                            st.prefetched = Some(shared.submit(obs)?);
+                        }
+                    } else if shared.warm_ahead > 0 && ahead == shared.warm_ahead {
+                        // A CPU idle for the queue's length runs the next chunk up to twice as
+                        // slow (examples/time_idle_chunk.rs): warm it a few ticks ahead.
                         shared.warm(obs);
                     }
                     Reply::Action(a, inferred)

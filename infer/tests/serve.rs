@@ -588,3 +588,58 @@ fn step_mode_resets_and_keeps_one_executor_per_connection() {
         }
     }
 }
+
+/// `--prefetch 1`: when one action is left, the next chunk is predicted from that tick's
+/// observation, and the queue continues from its action two ticks on (checked against a plain
+/// transcription of that rule over the in-process chunks).
+#[test]
+fn prefetch_continues_from_the_chunk_predicted_ahead() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ckpt = fixtures().join("policy_state");
+    let policy = Policy::load(&ckpt, &Device::flex()).unwrap();
+    let s = Server::start(&ckpt, &["--mode", "step", "--prefetch", "1"], tmp.path());
+    let mut c = remote::connect(&s.url, None).unwrap();
+    assert_eq!(c.metadata().prefetch, 1);
+    let (k, n) = (1, policy.config.n_action_steps);
+    let mut queue = std::collections::VecDeque::new();
+    let mut pending: Option<Vec<Vec<f32>>> = None;
+    c.reset().unwrap();
+    for t in 0..23 {
+        let obs = state_obs(t);
+        if queue.is_empty() {
+            let chunk = match pending.take() {
+                Some(p) => p.into_iter().skip(k + 1).collect(),
+                None => policy.predict_chunk(&obs).unwrap(),
+            };
+            queue.extend(chunk.into_iter().take(n));
+        }
+        let want = queue.pop_front().unwrap();
+        if pending.is_none() && queue.len() == k {
+            pending = Some(policy.predict_chunk(&obs).unwrap());
+        }
+        let got = c.select_action(&obs).unwrap();
+        let d = max_diff(&[got], &[want]);
+        assert!(d <= 1e-6, "tick {t}: off by {d}");
+    }
+    // Only with the action queue.
+    let out = Command::new(env!("CARGO_BIN_EXE_act-infer"))
+        .args([
+            "serve",
+            "--port",
+            "0",
+            "--mode",
+            "step",
+            "--ensemble",
+            "0.01",
+            "--prefetch",
+            "1",
+            "--checkpoint",
+        ])
+        .arg(&ckpt)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("--prefetch applies to the action queue")
+    );
+}

@@ -135,6 +135,12 @@ enum Command {
         /// a second idle a chunk can take twice as long.
         #[arg(long, default_value_t = 2)]
         warm_ahead: usize,
+        /// Step mode with the action queue: when K actions remain, predict the next chunk from
+        /// the current observation in the background and continue from its matching action, so
+        /// no tick waits for the network. Not LeRobot's queue (which predicts on the tick the
+        /// queue empties): the chunk is conditioned on an observation K+1 ticks old.
+        #[arg(long, default_value_t = 0, value_name = "K")]
+        prefetch: usize,
     },
     /// A closed control loop at a fixed rate against a server: request latency p50/p90/p99/max,
     /// the server's infer time, the overhead (latency minus infer), missed deadlines, the rate.
@@ -289,6 +295,7 @@ fn main() -> Result<()> {
             idle_timeout,
             max_frame_pixels,
             warm_ahead,
+            prefetch,
         } => {
             set_threads(threads)?;
             let source = match (checkpoint, p) {
@@ -318,6 +325,7 @@ fn main() -> Result<()> {
                     .then(|| std::time::Duration::from_secs(idle_timeout)),
                 max_frame_pixels,
                 warm_ahead,
+                prefetch,
             };
             act_infer::serve::run(cfg, |addr| {
                 println!("listening on ws://{addr}");
