@@ -85,6 +85,7 @@ enum Command {
         act-infer serve --checkpoint CKPT --mode step --ensemble 0.01 --host 0.0.0.0 --api-key \"$KEY\"\n  \
         act-infer serve --checkpoint CKPT --mode step --query-freq 5 --temperature 10")]
     Serve {
+        /// A checkpoint directory (act-train's, or LeRobot's save_pretrained layout).
         #[arg(long, required_unless_present = "preset")]
         checkpoint: Option<PathBuf>,
         /// Serve random weights of a preset's shapes instead of a checkpoint (for benchmarks).
@@ -101,6 +102,7 @@ enum Command {
         /// CPU threads for the network (default: all cores).
         #[arg(long)]
         threads: Option<usize>,
+        /// What a request returns.
         #[arg(long, value_enum, default_value = "chunk")]
         mode: ModeArg,
         /// Step mode: LeRobot's temporal ensembling with this coefficient (predicts every step).
