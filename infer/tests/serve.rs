@@ -464,8 +464,10 @@ fn past_max_clients_a_connection_is_refused_with_a_reason() {
     drop(b);
 }
 
-/// `clients` threads each send `requests` distinct observations; every reply is the in-process
-/// chunk of its own observation. Returns the server's RSS after warm-up and after the load.
+/// `clients` threads each send `requests` observations (ten distinct ones per client, cycled);
+/// every reply is the in-process chunk of its own observation. A first round of ten requests a
+/// client warms the server up (its connections' buffers, the workers' scratch); returns the
+/// server's RSS after it and after the full round.
 fn load(
     s: &Server,
     policy: &Policy,
@@ -477,35 +479,36 @@ fn load(
     let expected: Vec<_> = (0..clients * distinct)
         .map(|k| policy.predict_chunk(&obs(k)).unwrap())
         .collect();
-    // Warm-up: every client's connection path once.
-    {
-        let mut c = remote::connect(&s.url, None).unwrap();
-        for k in 0..distinct {
-            c.infer(&obs(k)).unwrap();
-        }
-    }
-    let rss_warm = s.rss_kb();
-    std::thread::scope(|scope| {
-        let handles: Vec<_> = (0..clients)
-            .map(|ci| {
-                let (obs, expected, url) = (&obs, &expected, &s.url);
-                scope.spawn(move || {
-                    let mut c = remote::connect(url, None).unwrap();
-                    c.set_timeout(Some(Duration::from_secs(60)));
-                    for r in 0..requests {
-                        let k = ci * distinct + r % distinct;
-                        let (chunk, _) = c.infer(&obs(k)).unwrap();
-                        let d = max_diff(&chunk, &expected[k]);
-                        assert!(d <= 1e-6, "client {ci} request {r}: off by {d}");
-                    }
+    let round = |requests: usize| {
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = (0..clients)
+                .map(|ci| {
+                    let (obs, expected, url) = (&obs, &expected, &s.url);
+                    scope.spawn(move || {
+                        let mut c = remote::connect(url, None).unwrap();
+                        c.set_timeout(Some(Duration::from_secs(60)));
+                        for r in 0..requests {
+                            let k = ci * distinct + r % distinct;
+                            let (chunk, _) = c.infer(&obs(k)).unwrap();
+                            let d = max_diff(&chunk, &expected[k]);
+                            assert!(d <= 1e-6, "client {ci} request {r}: off by {d}");
+                        }
+                    })
                 })
-            })
-            .collect();
-        for h in handles {
-            h.join().unwrap();
-        }
-    });
-    (rss_warm, s.rss_kb())
+                .collect();
+            for h in handles {
+                h.join().unwrap();
+            }
+        })
+    };
+    round(distinct);
+    let rss_warm = s.rss_kb();
+    round(requests);
+    let rss_after = s.rss_kb();
+    eprintln!(
+        "{clients} clients x {requests} requests: RSS {rss_warm} kB after warm-up, {rss_after} kB after"
+    );
+    (rss_warm, rss_after)
 }
 
 #[test]
