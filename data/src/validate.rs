@@ -164,20 +164,37 @@ pub fn check(ds: &LeRobotDataset, key: &str, strict: bool) -> Result<Report> {
     let lengths: Vec<usize> = ds.episodes.iter().map(|e| e.length).collect();
     let mut dims = Vec::with_capacity(col.dim);
     for d in 0..col.dim {
-        let raw = |i: usize| col.values[i * col.dim + d] as f64;
+        // One pass by episode: the normalized values, the non-finite ones, and where the values
+        // beyond 3σ sit.
         let mut reasons = Vec::new();
-        let bad: Vec<usize> = (0..n).filter(|&i| !raw(i).is_finite()).collect();
-        if let Some(&i) = bad.first() {
-            let (e, f) = locate(ds, i);
+        let mut z = Vec::with_capacity(n);
+        let (mut bad, mut first_bad) = (0usize, None);
+        let mut beyond = vec![0usize; ds.episodes.len()];
+        let mut max_z = vec![0f64; ds.episodes.len()];
+        let mut at_frames = Vec::new();
+        for (e, ep) in ds.episodes.iter().enumerate() {
+            for i in ep.dataset_from_index..ep.dataset_to_index {
+                let x = col.values[i * col.dim + d] as f64;
+                let frame = i - ep.dataset_from_index;
+                if !x.is_finite() {
+                    bad += 1;
+                    first_bad.get_or_insert((ep.episode_index, frame));
+                    continue;
+                }
+                let v = (x - s.mean[d]) / (s.std[d] + EPS);
+                z.push(v);
+                max_z[e] = max_z[e].max(v.abs());
+                if v.abs() > 3.0 {
+                    beyond[e] += 1;
+                    at_frames.push(frame);
+                }
+            }
+        }
+        if let Some((e, f)) = first_bad {
             reasons.push(format!(
-                "{} values are NaN or inf (the first at frame {f} of episode {e})",
-                bad.len()
+                "{bad} values are NaN or inf (the first at frame {f} of episode {e})"
             ));
         }
-        let z: Vec<f64> = (0..n)
-            .filter(|&i| raw(i).is_finite())
-            .map(|i| (raw(i) - s.mean[d]) / (s.std[d] + EPS))
-            .collect();
         let m = z.len().max(1) as f64;
         let mean = z.iter().sum::<f64>() / m;
         let std = (z.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / m).sqrt();
@@ -194,24 +211,6 @@ pub fn check(ds: &LeRobotDataset, key: &str, strict: bool) -> Result<Report> {
             reasons.push(format!(
                 "std {std:.4} is more than {STD_TOL} from 1: stale or wrong stats"
             ));
-        }
-        // Where the values beyond 3σ sit, by episode and frame.
-        let mut beyond = vec![0usize; ds.episodes.len()];
-        let mut max_z = vec![0f64; ds.episodes.len()];
-        let mut at_frames = Vec::new();
-        for (e, ep) in ds.episodes.iter().enumerate() {
-            for i in ep.dataset_from_index..ep.dataset_to_index {
-                let x = raw(i);
-                if !x.is_finite() {
-                    continue;
-                }
-                let z = ((x - s.mean[d]) / (s.std[d] + EPS)).abs();
-                max_z[e] = max_z[e].max(z);
-                if z > 3.0 {
-                    beyond[e] += 1;
-                    at_frames.push(i - ep.dataset_from_index);
-                }
-            }
         }
         let tail = (!at_frames.is_empty()).then(|| {
             at_frames.sort_unstable();
@@ -291,14 +290,6 @@ pub fn check(ds: &LeRobotDataset, key: &str, strict: bool) -> Result<Report> {
         outlier_episodes,
         pass,
     })
-}
-
-/// (episode index, frame within it) of global frame `i`.
-fn locate(ds: &LeRobotDataset, i: usize) -> (usize, usize) {
-    ds.episodes
-        .iter()
-        .find(|e| (e.dataset_from_index..e.dataset_to_index).contains(&i))
-        .map_or((0, i), |e| (e.episode_index, i - e.dataset_from_index))
 }
 
 /// What `validate --fix` does.

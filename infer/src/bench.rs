@@ -8,6 +8,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 use crate::InferError;
+use crate::checkpoint::CameraShapes;
 use crate::policy::{Image, Observation, Policy};
 
 #[derive(Debug, Clone, Serialize)]
@@ -20,10 +21,15 @@ pub struct Latency {
     pub hz: f64,
 }
 
+/// The `p` quantile of ascending `sorted` (nearest rank), `sorted` not empty.
+pub(crate) fn quantile(sorted: &[f64], p: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
 impl Latency {
     fn from(mut ms: Vec<f64>) -> Self {
         ms.sort_by(f64::total_cmp);
-        let q = |p: f64| ms[((ms.len() - 1) as f64 * p).round() as usize];
+        let q = |p: f64| quantile(&ms, p);
         Self {
             median_ms: q(0.5),
             p90_ms: q(0.9),
@@ -52,22 +58,33 @@ pub use act_model::peak_rss_mb;
 /// A fixed pseudo-random observation of the policy's shapes.
 pub fn observation(policy: &Policy) -> Observation {
     let f = &policy.config.features;
+    observation_of(f.state_dim, f.env_state_dim, policy.cameras(), None)
+}
+
+/// The same for given shapes, with the camera frames at `frame_size` (HxW) when given, else at
+/// the cameras' own size.
+pub fn observation_of(
+    state_dim: Option<usize>,
+    env_state_dim: Option<usize>,
+    cameras: &CameraShapes,
+    frame_size: Option<(usize, usize)>,
+) -> Observation {
     let vec = |n: usize, k: usize| {
         (0..n)
             .map(|i| ((i * 31 + k) % 17) as f32 / 17.0 - 0.5)
             .collect()
     };
-    let images: BTreeMap<String, Image> = policy
-        .cameras()
+    let images: BTreeMap<String, Image> = cameras
         .iter()
         .map(|(k, [_, h, w])| {
+            let (h, w) = frame_size.unwrap_or((*h, *w));
             let rgb = (0..h * w * 3).map(|i| ((i * 7) % 251) as u8).collect();
-            (k.clone(), Image::rgb8(*h, *w, rgb))
+            (k.clone(), Image::rgb8(h, w, rgb))
         })
         .collect();
     Observation {
-        state: f.state_dim.map(|n| vec(n, 1)),
-        env_state: f.env_state_dim.map(|n| vec(n, 2)),
+        state: state_dim.map(|n| vec(n, 1)),
+        env_state: env_state_dim.map(|n| vec(n, 2)),
         images,
     }
 }

@@ -493,7 +493,7 @@ pub fn encode_observation(obs: &Observation, reset: bool) -> Vec<u8> {
 }
 
 /// The server's timing of one request, in ms.
-#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Timing {
     /// The network forward (0 when step mode answered from its queue).
     pub infer_ms: f64,

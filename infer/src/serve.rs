@@ -721,6 +721,9 @@ async fn respond(
             match obs {
                 None => Reply::Reset,
                 Some(obs) => {
+                    // The observation goes to the network now, or stays for a prefetch or a
+                    // warming run after the step (a camera frame is not copied for nothing).
+                    let mut obs = Some(obs);
                     let chunk = match (ex.needs_chunk(), st.prefetched.take()) {
                         (false, p) => {
                             st.prefetched = p;
@@ -733,22 +736,30 @@ async fn respond(
                             Some(chunk.into_iter().skip(shared.prefetch + 1).collect())
                         }
                         (true, None) => {
-                            let (chunk, t) = shared.infer(obs.clone()).await?;
+                            let input = match shared.prefetch {
+                                0 => obs.take(),
+                                _ => obs.clone(),
+                            };
+                            let input = input.ok_or("no observation")?;
+                            let (chunk, t) = shared.infer(input).await?;
                             timing = t;
                             Some(chunk)
                         }
                     };
                     let inferred = chunk.is_some();
                     let a = ex.step(chunk).ok_or("no action for this step")?;
-                    let ahead = ex.ticks_until_chunk() + 1;
-                    if shared.prefetch > 0 {
-                        if st.prefetched.is_none() && ex.ticks_until_chunk() == shared.prefetch {
-                            st.prefetched = Some(shared.submit(obs)?);
+                    let coming = ex.ticks_until_chunk();
+                    if let Some(obs) = obs {
+                        if shared.prefetch > 0 {
+                            if st.prefetched.is_none() && coming == shared.prefetch {
+                                st.prefetched = Some(shared.submit(obs)?);
+                            }
+                        } else if !inferred && coming + 1 == shared.warm_ahead {
+                            // A CPU idle for the queue's length runs the next chunk up to twice
+                            // as slow (examples/time_idle_chunk.rs): warm it a few ticks ahead.
+                            // A tick that ran the network needs no warming.
+                            shared.warm(obs);
                         }
-                    } else if shared.warm_ahead > 0 && ahead == shared.warm_ahead {
-                        // A CPU idle for the queue's length runs the next chunk up to twice as
-                        // slow (examples/time_idle_chunk.rs): warm it a few ticks ahead.
-                        shared.warm(obs);
                     }
                     Reply::Action(a, inferred)
                 }

@@ -3,7 +3,6 @@
 //! reports request latency, the server's infer time, the overhead (latency minus infer: wire,
 //! msgpack, queueing), the deadlines missed at the period and the rate achieved.
 
-use std::collections::BTreeMap;
 use std::io::IsTerminal;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -11,7 +10,6 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use crate::policy::Image;
 use crate::protocol::{self, Metadata};
 use crate::remote::{self, RemoteError};
 use crate::{InferError, Observation};
@@ -42,7 +40,7 @@ impl Stats {
             return Self::default();
         }
         v.sort_by(f64::total_cmp);
-        let q = |p: f64| v[((v.len() as f64 - 1.0) * p).round() as usize];
+        let q = |p: f64| crate::bench::quantile(&v, p);
         Self {
             p50_ms: q(0.5),
             p90_ms: q(0.9),
@@ -78,27 +76,15 @@ pub struct ServeBenchReport {
 
 /// An observation of the server's shapes: fixed pseudo-random vectors and uint8 frames.
 pub fn observation(meta: &Metadata, frame_size: Option<(usize, usize)>) -> Observation {
-    let vec = |n: usize, k: usize| -> Vec<f32> {
-        (0..n)
-            .map(|i| ((i * 31 + k) % 17) as f32 / 17.0 - 0.5)
-            .collect()
-    };
-    let images: BTreeMap<String, Image> = meta
-        .cameras
-        .iter()
-        .map(|(k, [_, h, w])| {
-            let (h, w) = frame_size.unwrap_or((*h, *w));
-            let rgb = (0..h * w * 3).map(|i| ((i * 7) % 251) as u8).collect();
-            (k.clone(), Image::rgb8(h, w, rgb))
-        })
-        .collect();
-    Observation {
-        state: meta.state_dim.map(|n| vec(n, 1)),
-        env_state: meta.env_state_dim.map(|n| vec(n, 2)),
-        images,
-    }
+    crate::bench::observation_of(
+        meta.state_dim,
+        meta.env_state_dim,
+        &meta.cameras,
+        frame_size,
+    )
 }
 
+#[derive(Default)]
 struct Samples {
     latency: Vec<f64>,
     infer: Vec<f64>,
@@ -116,13 +102,7 @@ fn client_loop(
     c.set_timeout(Some(Duration::from_secs(30)));
     let frame = protocol::encode_observation(&observation(c.metadata(), cfg.frame_size), false);
     let period = Duration::from_secs_f64(1.0 / cfg.hz);
-    let mut s = Samples {
-        latency: Vec::new(),
-        infer: Vec::new(),
-        overhead: Vec::new(),
-        decode: Vec::new(),
-        missed: 0,
-    };
+    let mut s = Samples::default();
     let start = Instant::now();
     let end = Duration::from_secs_f64(cfg.seconds);
     let mut k: u32 = 0;
@@ -177,13 +157,7 @@ pub fn run(cfg: &ServeBenchConfig) -> Result<ServeBenchReport, InferError> {
         })
         .collect();
     live_progress(cfg, &handles, &done, &missed);
-    let mut all = Samples {
-        latency: Vec::new(),
-        infer: Vec::new(),
-        overhead: Vec::new(),
-        decode: Vec::new(),
-        missed: 0,
-    };
+    let mut all = Samples::default();
     for h in handles {
         let s = h
             .join()

@@ -100,14 +100,6 @@ pub struct ArrayRef<'a> {
 }
 
 impl ArrayRef<'_> {
-    pub fn len(&self) -> usize {
-        self.shape.iter().product()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
     /// The values as f32 (float dtypes only: an integer array is not silently taken as floats).
     pub fn to_f32(&self) -> Result<Vec<f32>, String> {
         let d = &self.data;
