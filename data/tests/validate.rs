@@ -27,7 +27,8 @@ fn write(dir: &Path, episodes: usize, spike: impl Fn(usize, usize, usize) -> f32
         let mut action = Vec::with_capacity(LEN * DIM);
         for t in 0..LEN {
             for d in 0..DIM {
-                let phase = t as f32 / LEN as f32 * 6.28 + d as f32 + e as f32 * 0.37;
+                let phase =
+                    t as f32 / LEN as f32 * std::f32::consts::TAU + d as f32 + e as f32 * 0.37;
                 // Dimension 4 is a nearly still joint, as a forearm roll is.
                 let amplitude = if d == 4 { 0.05 } else { 1.0 + 0.1 * d as f32 };
                 action.push(phase.sin() * amplitude + spike(e, t, d));

@@ -53,7 +53,7 @@ pub struct BenchReport {
     pub config: String,
 }
 
-pub use act_model::peak_rss_mb;
+pub use act_model::runtime::peak_rss_mb;
 
 /// A fixed pseudo-random observation of the policy's shapes.
 pub fn observation(policy: &Policy) -> Observation {

@@ -38,7 +38,11 @@ impl Execution {
             Self::Blend {
                 query_freq,
                 temperature,
-            } if query_freq == 0 || query_freq > chunk_size || !(temperature > 0.0) => {
+            } if query_freq == 0
+                || query_freq > chunk_size
+                || temperature.is_nan()
+                || temperature <= 0.0 =>
+            {
                 bad(format!(
                     "query_freq {query_freq} must be in 1..={chunk_size} (every step needs a chunk that covers it) and the temperature {temperature} positive"
                 ))

@@ -153,7 +153,8 @@ impl Policy {
     /// The model on a normalized input: unnormalized actions `[B, chunk, A]`, flat.
     fn run(&self, input: &ActInput) -> Result<(Vec<usize>, Vec<f32>), InferError> {
         // One hand-over to the thread pool for the whole forward, not one per parallel op.
-        let a = act_model::on_rayon_worker(|| self.model.forward(input, false, None))?.actions;
+        let a =
+            act_model::runtime::on_rayon_worker(|| self.model.forward(input, false, None))?.actions;
         let shape = a.dims().to_vec();
         let mut v = a
             .into_data()

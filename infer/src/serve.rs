@@ -48,7 +48,7 @@ pub enum Source {
 
 impl Source {
     fn load(&self, device: &str) -> Result<Policy, InferError> {
-        let d = act_model::device(device)?;
+        let d = act_model::runtime::device(device)?;
         match self {
             Self::Checkpoint(dir) => Policy::load(dir, &d),
             Self::Preset(p) => {

@@ -20,8 +20,8 @@ fn main() {
         *args.get(1).unwrap_or(&96),
         *args.get(2).unwrap_or(&128),
     );
-    // On a rayon worker, as act-train runs its steps (act_model::on_rayon_worker).
-    let (fwd, bwd) = act_model::on_rayon_worker(|| steps(b, h, w));
+    // On a rayon worker, as act-train runs its steps (act_model::runtime::on_rayon_worker).
+    let (fwd, bwd) = act_model::runtime::on_rayon_worker(|| steps(b, h, w));
     let med = |mut v: Vec<f64>| {
         v.remove(0);
         v.sort_by(f64::total_cmp);

@@ -1,13 +1,13 @@
 //! Times one 3x3 stride-1 convolution at each of ResNet-18's stage shapes for a 480x640 image
 //! (64 channels at 120x160 down to 512 at 15x20), by Winograd F(2x2, 3x3) and F(4x4, 3x3)
-//! ([`act_model::winograd`], what the CPU trunk picks between), beside burn Flex's conv2d on the
+//! ([`act_model::cpu::winograd`], what the CPU trunk picks between), beside burn Flex's conv2d on the
 //! same weights: best of 15, all cores.
 //!
 //!     cargo run -p act-model --example time_conv3x3
 
 use std::time::Instant;
 
-use act_model::winograd::{Conv, Tile, Weights};
+use act_model::cpu::winograd::{Conv, Tile, Weights};
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2dConfig;
 use burn::tensor::{Device, Tensor, TensorData};

@@ -1,4 +1,4 @@
-//! Times the streamed few-row linear (`act_model::cpu_linear`) at the encoder's shapes: 3 rows
+//! Times the streamed few-row linear (`act_model::cpu::streamed`) at the encoder's shapes: 3 rows
 //! (state-only) and 14 (one 96x128 camera), through one layer over and over (its weights in
 //! cache) and through 40 distinct layers in turn (262 MB, read from memory as at inference),
 //! best of 5, all cores.
@@ -7,7 +7,7 @@
 
 use std::time::Instant;
 
-use act_model::cpu_linear::CpuLinear;
+use act_model::cpu::streamed::CpuLinear;
 use burn::nn::LinearConfig;
 use burn::tensor::{Device, Distribution, Tensor};
 

@@ -14,7 +14,7 @@ fn main() {
             .unwrap_or(d)
     };
     let (b, s, iters) = (arg(1, 8), arg(2, 102), arg(3, 15));
-    act_model::on_rayon_worker(|| run(b, s, iters));
+    act_model::runtime::on_rayon_worker(|| run(b, s, iters));
 }
 
 fn run(b: usize, s: usize, iters: usize) {

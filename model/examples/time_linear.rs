@@ -3,7 +3,7 @@
 //! time_linear -- [ROWS]` (default 816 = batch 8 x the VAE encoder's 102 tokens).
 use std::time::Instant;
 
-use act_model::linear::{linear, linear_relu};
+use act_model::cpu::linear::{linear, linear_relu};
 use burn::nn::LinearConfig;
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Distribution, Tensor};
@@ -13,7 +13,7 @@ fn main() {
         .nth(1)
         .and_then(|a| a.parse().ok())
         .unwrap_or(816);
-    act_model::on_rayon_worker(|| run(rows));
+    act_model::runtime::on_rayon_worker(|| run(rows));
 }
 
 fn run(rows: usize) {

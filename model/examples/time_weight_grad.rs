@@ -1,7 +1,7 @@
 //! Times the weight gradient's gemm of each kind of backbone convolution three ways on the gemm
 //! crate (2 threads here, batch 8 at 96x128): `dW[Cout, K] = dY · col^T` split by the crate,
 //! its transpose `dW^T[K, Cout] = col · dY^T` split by the crate, and the transpose with the
-//! pixel axis cut into one chunk per thread (`cpu_conv`'s choice for 64 and 128 channels):
+//! pixel axis cut into one chunk per thread (`cpu::conv`'s choice for 64 and 128 channels):
 //!
 //!     cargo run -p act-model --example time_weight_grad
 

@@ -11,10 +11,10 @@ use burn::tensor::{Bool, Device, Distribution, Tensor};
 use crate::ModelError;
 use crate::backbone::{FEATURE_CHANNELS, ResNet18};
 use crate::config::ActConfig;
-use crate::cpu_conv::conv2d;
-use crate::cpu_trunk::CpuVisionTrunk;
+use crate::cpu::conv::conv2d;
+use crate::cpu::linear::linear;
+use crate::cpu::trunk::CpuVisionTrunk;
 use crate::cvae::{Latent, VaeEncoder};
-use crate::linear::linear;
 use crate::position::sine_2d;
 use crate::transformer::{Decoder, Encoder};
 
@@ -149,14 +149,14 @@ impl Act {
     /// Prepares the network for inference: folds the batch norms, computes the first decoder
     /// layer's self-attention block and its cross-attention's query projection once (see
     /// `decoder_prefix`) and, on the CPU, packs the
-    /// vision trunk ([`crate::cpu_trunk`]) and the transformer's linear layers
-    /// ([`crate::cpu_linear`]). Do not train or save a prepared network.
+    /// vision trunk ([`crate::cpu::trunk`]) and the transformer's linear layers
+    /// ([`crate::cpu::streamed`]). Do not train or save a prepared network.
     pub fn prepare_inference(&mut self) -> Result<(), ModelError> {
         self.fold_batch_norm();
         let device = self.action_head.weight.device();
         let cpu = device == Device::flex();
         self.cpu_trunk = match (&self.backbone, &self.encoder_img_feat_input_proj) {
-            (Some(b), Some(p)) if cpu => Some(CpuVisionTrunk::new(b, p)?),
+            (Some(b), Some(p)) if cpu => Some(CpuVisionTrunk::new(&b.trunk_weights(p)?)?),
             _ => None,
         };
         if cpu {

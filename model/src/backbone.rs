@@ -2,7 +2,9 @@
 //! statistics used as they are, never updated; the affine parameters fixed; the convolutions
 //! still train.
 
-use crate::cpu_conv::{self, Epilogue, conv2d};
+use crate::ModelError;
+use crate::cpu::conv::{Epilogue, conv2d, conv2d_bn, train_padding};
+use crate::cpu::trunk::{BlockWeights, ConvWeights, TrunkWeights};
 use burn::module::{Module, Param};
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -76,7 +78,7 @@ fn fold(conv: &mut Conv2d, bn: &mut FrozenBatchNorm2d) {
     bn.folded = true;
 }
 
-/// `relu?(bn(conv(x)) + residual?)`: as one op through [`cpu_conv::conv2d_bn`] where it takes the
+/// `relu?(bn(conv(x)) + residual?)`: as one op through [`conv2d_bn`] where it takes the
 /// convolution (a bias-free one before a batch norm not yet folded), as burn's ops otherwise.
 fn conv_bn(
     conv: &Conv2d,
@@ -85,13 +87,12 @@ fn conv_bn(
     residual: Option<Tensor<4>>,
     relu: bool,
 ) -> Tensor<4> {
-    if let (false, None, Some(padding)) = (bn.folded, &conv.bias, cpu_conv::train_padding(conv, &x))
-    {
+    if let (false, None, Some(padding)) = (bn.folded, &conv.bias, train_padding(conv, &x)) {
         let (scale, shift) = bn.scale_shift();
         let values = |t: Tensor<1>| t.into_data().convert::<f32>().try_into_vec::<f32>();
         if let (Ok(scale), Ok(shift)) = (values(scale), values(shift)) {
             let epilogue = Epilogue { scale, shift, relu };
-            return cpu_conv::conv2d_bn(conv, padding, x, residual, epilogue);
+            return conv2d_bn(conv, padding, x, residual, epilogue);
         }
     }
     let y = bn.forward(conv2d(conv, x));
@@ -206,6 +207,45 @@ impl ResNet18 {
         }
     }
 
+    /// The weights the CPU inference trunk ([`crate::cpu::trunk`]) packs: this backbone's, its
+    /// batch norms folded in (call [`Self::fold_batch_norm`] first), and the projection `proj`
+    /// that follows it.
+    pub fn trunk_weights(&self, proj: &Conv2d) -> Result<TrunkWeights, ModelError> {
+        let blocks = || {
+            self.layer1
+                .iter()
+                .chain(&self.layer2)
+                .chain(&self.layer3)
+                .chain(&self.layer4)
+        };
+        let all_folded = self.bn1.folded
+            && blocks().all(|b| {
+                b.bn1.folded && b.bn2.folded && b.downsample.as_ref().is_none_or(|d| d.bn.folded)
+            });
+        if !all_folded {
+            return Err(ModelError::Config(
+                "CPU trunk: fold the batch norms before packing the backbone".into(),
+            ));
+        }
+        Ok(TrunkWeights {
+            conv1: conv_weights(&self.conv1)?,
+            blocks: blocks()
+                .map(|b| {
+                    Ok(BlockWeights {
+                        conv1: conv_weights(&b.conv1)?,
+                        conv2: conv_weights(&b.conv2)?,
+                        downsample: b
+                            .downsample
+                            .as_ref()
+                            .map(|d| conv_weights(&d.conv))
+                            .transpose()?,
+                    })
+                })
+                .collect::<Result<_, ModelError>>()?,
+            proj: conv_weights(proj)?,
+        })
+    }
+
     /// `[B, 3, H, W]` (ImageNet-normalized) to layer4's `[B, 512, H/32, W/32]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let x = conv_bn(&self.conv1, &self.bn1, x, None, true);
@@ -223,10 +263,53 @@ impl ResNet18 {
     }
 }
 
+/// A burn convolution's weights as plain values: square, undilated, ungrouped, equal strides
+/// and symmetric padding (what ResNet-18 and the projection have).
+fn conv_weights(conv: &Conv2d) -> Result<ConvWeights, ModelError> {
+    let [cout, cin, kh, kw] = conv.weight.dims();
+    let [sh, sw] = conv.stride;
+    let pad = match &conv.padding {
+        PaddingConfig2d::Explicit(t, l, b, r) if t == l && l == b && b == r => *t,
+        PaddingConfig2d::Valid => 0,
+        other => {
+            return Err(ModelError::Config(format!(
+                "CPU trunk: padding {other:?} is not symmetric explicit padding"
+            )));
+        }
+    };
+    if kh != kw || sh != sw || conv.dilation != [1, 1] || conv.groups != 1 {
+        return Err(ModelError::Config(format!(
+            "CPU trunk: kernel {kh}x{kw}, stride {sh}x{sw}, dilation {:?}, groups {}: \
+             expected a square, undilated, ungrouped convolution",
+            conv.dilation, conv.groups
+        )));
+    }
+    let values = |t: Tensor<1>, what: &str| {
+        t.into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .map_err(|e| ModelError::Weights(format!("CPU trunk: reading the {what}: {e:?}")))
+    };
+    Ok(ConvWeights {
+        cout,
+        cin,
+        k: kh,
+        stride: sh,
+        pad,
+        weight: values(conv.weight.val().flatten(0, 3), "convolution weight")?,
+        bias: conv
+            .bias
+            .as_ref()
+            .map(|b| values(b.val(), "convolution bias"))
+            .transpose()?,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use burn::tensor::TensorData;
+    use crate::cpu::trunk::CpuVisionTrunk;
+    use burn::tensor::{Distribution, TensorData};
 
     fn vals<const D: usize>(t: Tensor<D>) -> Vec<f32> {
         t.into_data().try_into_vec::<f32>().unwrap()
@@ -280,7 +363,7 @@ mod tests {
             let (x1, x2) = (input([b, cin, h, w], 0), input([b, cin, h, w], 0));
             let (r1, r2) = (input([b, cout, oh, ow], 3), input([b, cout, oh, ow], 3));
             let fused = conv_bn(&c, &bn, x1.clone(), residual.then(|| r1.clone()), relu);
-            // The same convolution unfused: cpu_conv's, then burn's batch norm, add and ReLU.
+            // The same convolution unfused: the CPU kernel's, then burn's batch norm, add and ReLU.
             let mut apart = bn.forward(conv2d(&c, x2.clone()));
             if residual {
                 apart = apart + r2.clone();
@@ -312,6 +395,77 @@ mod tests {
                     &format!("{what}: dresidual"),
                 );
             }
+        }
+    }
+
+    fn randomize(bn: &mut FrozenBatchNorm2d, device: &Device) {
+        let c = bn.weight.dims()[0];
+        let r = |lo, hi| {
+            Param::from_tensor(Tensor::<1>::random(
+                [c],
+                Distribution::Uniform(lo, hi),
+                device,
+            ))
+        };
+        bn.weight = r(0.5, 1.5);
+        bn.bias = r(-0.5, 0.5);
+        bn.running_mean = r(-0.2, 0.2);
+        bn.running_var = r(0.5, 2.0);
+    }
+
+    /// The CPU inference trunk against burn's convolutions on the same folded weights, at odd sizes (the
+    /// padding and stride edges) and with two images (the batch edge).
+    #[test]
+    fn matches_the_burn_backbone() {
+        let device = Device::flex();
+        let mut net = ResNet18::new(&device);
+        randomize(&mut net.bn1, &device);
+        for b in net
+            .layer1
+            .iter_mut()
+            .chain(&mut net.layer2)
+            .chain(&mut net.layer3)
+            .chain(&mut net.layer4)
+        {
+            randomize(&mut b.bn1, &device);
+            randomize(&mut b.bn2, &device);
+            if let Some(d) = &mut b.downsample {
+                randomize(&mut d.bn, &device);
+            }
+        }
+        let proj = Conv2dConfig::new([512, 32], [1, 1]).init(&device);
+        let unpacked = net.trunk_weights(&proj);
+        assert!(unpacked.is_err(), "an unfolded backbone must be refused");
+        net.fold_batch_norm();
+        let trunk = CpuVisionTrunk::new(&net.trunk_weights(&proj).unwrap()).unwrap();
+        // 37x53: layer4's maps (2x2, 8 pixels for the two images) and the projection stream
+        // through the weights. 97x131: layer1's maps (25x33) take the Winograd path, with
+        // partial tiles. 480x640, ALOHA's camera: F(4x4, 3x3) on layers 1-3 (layer1 in blocks
+        // per core, the others one block split by point), F(2x2, 3x3) on layer4.
+        for [h, w] in [[37, 53], [97, 131], [480, 640]] {
+            let x = Tensor::<4>::random([2, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
+            let feat = net.forward(x.clone());
+            let [n, d, fh, fw] = proj.forward(feat).dims();
+            let want = proj
+                .forward(net.forward(x.clone()))
+                .reshape([n, d, fh * fw])
+                .swap_dims(1, 2)
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap();
+            let (got, hw) = trunk.forward(x, &device).unwrap();
+            assert_eq!(hw, [fh, fw]);
+            assert_eq!(got.dims(), [n, fh * fw, d]);
+            let got = got.into_data().try_to_vec::<f32>().unwrap();
+            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let err = got
+                .iter()
+                .zip(&want)
+                .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+            assert!(
+                err <= 1e-4 * scale.max(1.0),
+                "{h}x{w}: max abs err {err} (scale {scale})"
+            );
         }
     }
 }

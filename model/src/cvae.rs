@@ -7,7 +7,7 @@ use burn::nn::{Embedding, EmbeddingConfig, Linear, LinearConfig};
 use burn::tensor::{Bool, Device, Tensor};
 
 use crate::config::ActConfig;
-use crate::linear::linear;
+use crate::cpu::linear::linear;
 use crate::position::sinusoid_table;
 use crate::transformer::Encoder;
 

@@ -10,12 +10,12 @@ use burn::tensor::activation::{gelu, quiet_softmax, relu, softmax};
 use burn::tensor::{Bool, Device, Tensor};
 
 use crate::ModelError;
-use crate::attention::attention;
 use crate::config::{ActConfig, Activation};
-use crate::cpu_linear::CpuLinear;
-use crate::dropout::{dropout, residual_dropout};
-use crate::layer_norm::layer_norm;
-use crate::linear::{linear, linear_relu};
+use crate::cpu::attention::attention;
+use crate::cpu::dropout::{dropout, residual_dropout};
+use crate::cpu::layer_norm::layer_norm;
+use crate::cpu::linear::{linear, linear_relu};
+use crate::cpu::streamed::CpuLinear;
 
 fn mha(c: &ActConfig, device: &Device) -> MultiHeadAttention {
     MultiHeadAttentionConfig::new(c.dim_model, c.n_heads)
@@ -23,7 +23,7 @@ fn mha(c: &ActConfig, device: &Device) -> MultiHeadAttention {
         .init(device)
 }
 
-/// One attention's four projections packed for the CPU ([`crate::cpu_linear`]), set by
+/// One attention's four projections packed for the CPU ([`crate::cpu::streamed`]), set by
 /// `pack_for_cpu` on a network prepared for inference.
 #[derive(Debug, Clone)]
 pub struct CpuAttention {
@@ -180,7 +180,7 @@ impl EncoderLayer {
         }
     }
 
-    /// Packs the linear layers for [`crate::cpu_linear`]: inference on the CPU only (dropout
+    /// Packs the linear layers for [`crate::cpu::streamed`]: inference on the CPU only (dropout
     /// is no longer applied).
     pub fn pack_for_cpu(&mut self) -> Result<(), ModelError> {
         self.cpu_attn = Some(CpuAttention::new(&self.self_attn)?);
@@ -299,7 +299,7 @@ impl DecoderLayer {
         }
     }
 
-    /// Packs the cross-attention and feed-forward linears for [`crate::cpu_linear`] (inference
+    /// Packs the cross-attention and feed-forward linears for [`crate::cpu::streamed`] (inference
     /// on the CPU only; the self-attention block is precomputed there).
     pub fn pack_for_cpu(&mut self) -> Result<(), ModelError> {
         self.cpu_cross_attn = Some(CpuAttention::new(&self.multihead_attn)?);

@@ -2,7 +2,7 @@
 //! generator is process-wide, and a test drawing from it in parallel (any random init) would
 //! land between `seed` and the draw.
 
-use act_model::dropout::dropout;
+use act_model::cpu::dropout::dropout;
 use burn::nn::DropoutConfig;
 use burn::tensor::{Device, Tensor};
 

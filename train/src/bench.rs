@@ -71,7 +71,9 @@ pub fn run(
     device: &Device,
 ) -> Result<TrainBench, TrainError> {
     // As in training: the step's parallel ops start from a pool worker.
-    act_model::on_rayon_worker(|| run_on_worker(config, cameras, name, batch_size, steps, device))
+    act_model::runtime::on_rayon_worker(|| {
+        run_on_worker(config, cameras, name, batch_size, steps, device)
+    })
 }
 
 fn run_on_worker(
@@ -146,7 +148,7 @@ fn run_on_worker(
         forward_ms,
         backward_ms,
         optimizer_ms,
-        peak_rss_mb: act_model::peak_rss_mb(),
+        peak_rss_mb: act_model::runtime::peak_rss_mb(),
         device: format!("{device:?}"),
     })
 }

@@ -54,7 +54,7 @@ pub struct Outcome {
 
 /// The run's device: Flex on the CPU, or wgpu when built with the `wgpu` feature.
 pub fn device(kind: DeviceKind) -> Result<Device, TrainError> {
-    Ok(act_model::device(match kind {
+    Ok(act_model::runtime::device(match kind {
         DeviceKind::Cpu => "cpu",
         DeviceKind::Wgpu => "wgpu",
     })?)
@@ -133,7 +133,7 @@ pub fn train(cfg: &TrainConfig, opts: &RunOptions) -> Result<Outcome, TrainError
             .build_global();
     }
     // The step's hundreds of parallel ops start from a pool worker, not from this thread.
-    act_model::on_rayon_worker(|| train_on_worker(cfg, opts))
+    act_model::runtime::on_rayon_worker(|| train_on_worker(cfg, opts))
 }
 
 fn train_on_worker(cfg: &TrainConfig, opts: &RunOptions) -> Result<Outcome, TrainError> {

@@ -157,7 +157,7 @@ enum Command {
 }
 
 fn device(d: DeviceArg) -> Result<Device> {
-    Ok(act_model::device(match d {
+    Ok(act_model::runtime::device(match d {
         DeviceArg::Cpu => "cpu",
         DeviceArg::Wgpu => "wgpu",
     })?)

@@ -177,7 +177,7 @@ fn set_threads(threads: Option<usize>) -> Result<usize> {
 }
 
 fn device(d: DeviceArg) -> Result<Device> {
-    Ok(act_model::device(match d {
+    Ok(act_model::runtime::device(match d {
         DeviceArg::Cpu => "cpu",
         DeviceArg::Wgpu => "wgpu",
     })?)

@@ -11,7 +11,7 @@
 //! is one (batch, head): it reads its head's columns of `q`, `k` and `v` in place (`[B, S, D]`,
 //! the head `h` at columns `h · d_k ..`), and writes its columns of the context straight into
 //! `[B, S, D]`; the products are single-threaded gemms on the task's block, the softmax runs
-//! over rows while they are in cache, and the dropout mask is hashed ([`crate::dropout`]) as it
+//! over rows while they are in cache, and the dropout mask is hashed ([`super::dropout`]) as it
 //! is applied, again in the backward, never stored. The weights before dropout are kept for
 //! the backward, as burn keeps them.
 
@@ -23,13 +23,12 @@ use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Flex, TensorMetadata, backend_extension};
 use burn::nn::attention::MultiHeadAttention;
-use burn::tensor::{Bool, DType, Device, Tensor, TensorData};
+use burn::tensor::{Bool, DType, Device, Tensor};
 use rayon::prelude::*;
 
-use crate::cpu_conv::f32s;
-use crate::dropout::{Mask, draw_seed};
-use crate::linear::gemm_into;
-use crate::winograd::SharedOut;
+use super::base::{SharedOut, f32s, tensor};
+use super::dropout::{Mask, draw_seed};
+use super::gemm::gemm_into;
 
 /// burn's `MultiHeadAttention` core from the projected `q` (`[B, S1, D]`), `k` and `v`
 /// (`[B, S2, D]`), fused on the Flex device (f32, plain softmax; at inference too, untracked);
@@ -49,7 +48,7 @@ pub fn attention(
         Some(m) => m.clone().float(),
         None => Tensor::<2>::zeros([b, s2], &device),
     };
-    // Dropout only in training, as [`crate::dropout::dropout`].
+    // Dropout only in training, as [`super::dropout::dropout`].
     let prob = if mha.dropout.training.is_enabled() && device.is_autodiff() {
         mha.dropout.prob
     } else {
@@ -134,10 +133,6 @@ impl Dims {
     fn head(&self, s: usize, b: usize, h: usize) -> usize {
         b * s * self.d + h * self.dk
     }
-}
-
-fn tensor(values: Vec<f32>, dims: Vec<usize>) -> FlexTensor {
-    FlexTensor::from_data(TensorData::new(values, dims))
 }
 
 impl TrainAttention for Flex {
@@ -451,8 +446,9 @@ impl<B: Backend + TrainAttention, C: CheckpointStrategy> TrainAttention for Auto
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::dropout::keep_mask;
+    use crate::cpu::dropout::keep_mask;
     use burn::backend::Dispatch;
+    use burn::tensor::TensorData;
     use burn::tensor::activation::softmax;
 
     fn vals<const D: usize>(t: Tensor<D>) -> Vec<f32> {

@@ -23,7 +23,7 @@ use burn::nn::LayerNorm;
 use burn::tensor::{DType, Device, Tensor};
 use rayon::prelude::*;
 
-use crate::cpu_conv::{f32s, tensor};
+use super::base::{f32s, tensor};
 
 /// The epsilon of every layer norm ACT builds: `LayerNormConfig`'s default, as torch's
 /// `nn.LayerNorm`'s (burn keeps a module's own epsilon private).

@@ -30,7 +30,7 @@ use burn::nn::Dropout;
 use burn::tensor::{DType, Device, Distribution, Int, Tensor};
 use rayon::prelude::*;
 
-use crate::cpu_conv::{f32s, in_place};
+use super::base::{f32s, in_place};
 
 /// Elements per parallel task: large enough that a task outweighs its scheduling. Even, so that
 /// a task's elements pair up as the hash's do.

@@ -6,7 +6,7 @@
 //! writes it again: for the encoder's 13 MB of feed-forward weights per layer that packing is
 //! most of the time. Here a few rows stream through the weights row by row instead (each weight
 //! read once, in an order packed for it, column blocks across rayon's threads); above
-//! [`STREAM_MAX_ROWS`] rows a gemm does the work ([`crate::linear::linear`]).
+//! [`STREAM_MAX_ROWS`] rows a gemm does the work ([`super::linear::linear`]).
 
 use burn::nn::Linear;
 use burn::tensor::{Tensor, TensorData};
@@ -57,7 +57,7 @@ impl Panels {
     /// in groups of 16 was slower than the gemm: 6.1-7.9 ms against 5.3-6.7 for the decoder.)
     pub(crate) fn stream(&self, x: &[f32], rows: usize) -> Vec<f32> {
         let (k, n) = (self.d_in, self.d_out);
-        assert!(rows <= STREAM_MAX_ROWS, "cpu_linear: {rows} rows to stream");
+        assert!(rows <= STREAM_MAX_ROWS, "streamed linear: {rows} rows to stream");
         // The rows transposed, `[k][rows]`: a step of the kernel reads one run of them.
         let mut xt = vec![0f32; k * rows];
         for (r, xr) in x.chunks_exact(k).take(rows).enumerate() {
@@ -128,11 +128,11 @@ impl CpuLinear {
     /// falls back to should `x` not be plain f32 data.
     pub fn forward(&self, linear: &Linear, x: Tensor<3>) -> Tensor<3> {
         if !self.streams(&x) {
-            return crate::linear::linear(linear, x);
+            return super::linear::linear(linear, x);
         }
         let [b, s, _] = x.dims();
         let Ok(data) = x.clone().into_data().convert::<f32>().try_into_vec::<f32>() else {
-            return crate::linear::linear(linear, x);
+            return super::linear::linear(linear, x);
         };
         let mut out = self.weight.stream(&data, b * s);
         if let Some(bias) = &self.bias {
@@ -146,7 +146,7 @@ impl CpuLinear {
     }
 
     /// Whether `x` streams (at most [`STREAM_MAX_ROWS`] rows of `d_in`); else a gemm
-    /// ([`crate::linear::linear`]) does the work.
+    /// ([`super::linear::linear`]) does the work.
     pub fn streams(&self, x: &Tensor<3>) -> bool {
         let [b, s, d] = x.dims();
         b * s <= STREAM_MAX_ROWS && d == self.weight.d_in

@@ -6,22 +6,21 @@
 //! Here the activations stay NHWC from the first convolution to the tokens, the weights are
 //! packed once (`[kh * kw * cin, cout]`, batch norm folded in), each convolution is an im2col
 //! tile and one gemm-crate call per tile (the larger 3x3 stride-1 maps by Winograd's F(4x4, 3x3)
-//! or F(2x2, 3x3) instead, [`crate::winograd`]), and the bias, the residual and the ReLU are applied
+//! or F(2x2, 3x3) instead, [`super::winograd`]), and the bias, the residual and the ReLU are applied
 //! to the tile while it is still in cache. Tiles run on rayon's pool (the one `--threads` sizes).
 //!
-//! The function is the same as [`crate::backbone::ResNet18::forward`] followed by
-//! `encoder_img_feat_input_proj`; only the order of the sums differs (the parity tests hold it
-//! to LeRobot's outputs).
+//! The function is the same as the backbone's `ResNet18::forward` followed by
+//! `encoder_img_feat_input_proj`, from the plain weights the network hands over
+//! ([`TrunkWeights`]); only the order of the sums differs (a test beside the backbone holds it
+//! to burn's convolutions, the parity tests to LeRobot's outputs).
 
-use burn::nn::PaddingConfig2d;
-use burn::nn::conv::Conv2d;
 use burn::tensor::{Device, Tensor, TensorData};
 use rayon::prelude::*;
 
+use super::gemm::{Parallelism, gemm_call};
+use super::streamed::{Panels, STREAM_MAX_ROWS};
+use super::winograd::{self, WINOGRAD_MIN_PIXELS, winograd_tile};
 use crate::ModelError;
-use crate::backbone::{BasicBlock, ResNet18};
-use crate::cpu_linear::{Panels, STREAM_MAX_ROWS};
-use crate::winograd;
 
 /// An NHWC feature map: `n` images of `h x w` pixels with `c` channels, channels innermost.
 #[derive(Debug, Clone)]
@@ -31,6 +30,37 @@ struct FeatureMap {
     w: usize,
     c: usize,
     data: Vec<f32>,
+}
+
+/// One convolution's weights as the network hands them to the trunk: `weight` in burn's and
+/// PyTorch's layout `[cout, cin, k, k]` (square kernels, equal strides, symmetric padding: what
+/// ResNet-18 has), with any batch norm after it already folded in.
+#[derive(Debug, Clone)]
+pub struct ConvWeights {
+    pub cout: usize,
+    pub cin: usize,
+    pub k: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub weight: Vec<f32>,
+    pub bias: Option<Vec<f32>>,
+}
+
+/// A basic block: `relu(conv2(relu(conv1(x))) + downsample?(x))`.
+#[derive(Debug, Clone)]
+pub struct BlockWeights {
+    pub conv1: ConvWeights,
+    pub conv2: ConvWeights,
+    pub downsample: Option<ConvWeights>,
+}
+
+/// ResNet-18 to layer4 (the stem's convolution, then layer1's to layer4's blocks in order) and
+/// the 1x1 projection to the transformer's width.
+#[derive(Debug, Clone)]
+pub struct TrunkWeights {
+    pub conv1: ConvWeights,
+    pub blocks: Vec<BlockWeights>,
+    pub proj: ConvWeights,
 }
 
 /// A convolution with its batch norm folded in, weights packed for the gemm: row
@@ -44,7 +74,7 @@ struct PackedConv {
     cout: usize,
     weight: Vec<f32>,
     bias: Vec<f32>,
-    /// For 3x3 stride-1 convolutions: the weights transformed for [`crate::winograd`].
+    /// For 3x3 stride-1 convolutions: the weights transformed for [`super::winograd`].
     winograd: Option<winograd::Weights>,
     /// For layer4 and the projection (512 output channels): the weights packed for streaming,
     /// for maps of at most [`STREAM_MAX_ROWS`] pixels (3x4 at 96x128), where the gemm's
@@ -52,48 +82,27 @@ struct PackedConv {
     streamed: Option<Panels>,
 }
 
-/// Maps of at least this many pixels per image take the Winograd path (on smaller ones, im2col
-/// measured as fast or faster).
-pub(crate) const WINOGRAD_MIN_PIXELS: usize = 256;
-
-/// F(4x4, 3x3), but F(2x2, 3x3) on layer4 (512 channels): there the two measured about as fast
-/// (`cargo run -p act-model --example time_conv3x3`), and F(2x2, 3x3)'s transformed weights are
-/// 16/9 of the originals instead of 36/9 (about 110 MB less for layer4).
-pub(crate) fn winograd_tile(cout: usize) -> winograd::Tile {
-    if cout >= 512 {
-        winograd::Tile::F2
-    } else {
-        winograd::Tile::F4
-    }
-}
-
 /// About how many f32 one im2col tile holds (256 KiB: in L2 with the gemm's packed panels).
 const TILE_FLOATS: usize = 64 * 1024;
 
 impl PackedConv {
-    /// Packs a (folded) burn convolution. Square kernels, equal strides and symmetric explicit
-    /// padding only: what ResNet-18 has.
-    fn new(conv: &Conv2d) -> Result<Self, ModelError> {
-        let [cout, cin, kh, kw] = conv.weight.dims();
-        let [sh, sw] = conv.stride;
-        let pad = match &conv.padding {
-            PaddingConfig2d::Explicit(t, l, b, r) if t == l && l == b && b == r => *t,
-            PaddingConfig2d::Valid => 0,
-            other => {
-                return Err(ModelError::Config(format!(
-                    "CPU trunk: padding {other:?} is not symmetric explicit padding"
-                )));
-            }
-        };
-        if kh != kw || sh != sw || conv.dilation != [1, 1] || conv.groups != 1 {
-            return Err(ModelError::Config(format!(
-                "CPU trunk: kernel {kh}x{kw}, stride {sh}x{sw}, dilation {:?}, groups {}: \
-                 expected a square, undilated, ungrouped convolution",
-                conv.dilation, conv.groups
+    /// Packs one convolution's weights.
+    fn new(conv: &ConvWeights) -> Result<Self, ModelError> {
+        let ConvWeights {
+            cout,
+            cin,
+            k,
+            stride,
+            pad,
+            ..
+        } = *conv;
+        if conv.weight.len() != cout * cin * k * k {
+            return Err(ModelError::Weights(format!(
+                "CPU trunk: {} convolution weights, expected {cout}x{cin}x{k}x{k}",
+                conv.weight.len()
             )));
         }
-        let k = kh;
-        let w = to_vec(conv.weight.val().into_data(), "conv weight")?;
+        let w = &conv.weight;
         let mut weight = vec![0f32; k * k * cin * cout];
         for co in 0..cout {
             for ci in 0..cin {
@@ -106,15 +115,21 @@ impl PackedConv {
             }
         }
         let bias = match &conv.bias {
-            Some(b) => to_vec(b.val().into_data(), "conv bias")?,
+            Some(b) if b.len() == cout => b.clone(),
+            Some(b) => {
+                return Err(ModelError::Weights(format!(
+                    "CPU trunk: {} convolution biases, expected {cout}",
+                    b.len()
+                )));
+            }
             None => vec![0f32; cout],
         };
-        let winograd = (k == 3 && sh == 1 && pad == 1 && winograd::supports(cin, cout))
-            .then(|| winograd::Weights::new(&w, cin, cout, winograd_tile(cout)));
+        let winograd = (k == 3 && stride == 1 && pad == 1 && winograd::supports(cin, cout))
+            .then(|| winograd::Weights::new(w, cin, cout, winograd_tile(cout)));
         let streamed = (cout >= 512).then(|| Panels::new(&weight, k * k * cin, cout));
         Ok(Self {
             k,
-            stride: sh,
+            stride,
             pad,
             cin,
             cout,
@@ -201,7 +216,7 @@ impl PackedConv {
                             let m = c.len() / n;
                             col.resize(m * kdim, 0.0);
                             self.im2col(x, oh, ow, start + t * tile, m, col);
-                            self.gemm_tile(col, c, gemm::Parallelism::None);
+                            self.gemm_tile(col, c, Parallelism::None);
                             epilogue(c, &self.bias, None, true);
                         }
                         for (r, d) in dst.chunks_exact_mut(pw * n).enumerate() {
@@ -220,14 +235,14 @@ impl PackedConv {
     }
 
     /// `dst (m x cout) = lhs (m x kdim) · weight`, m from `dst`'s length.
-    fn gemm_tile(&self, lhs: &[f32], dst: &mut [f32], par: gemm::Parallelism) {
+    fn gemm_tile(&self, lhs: &[f32], dst: &mut [f32], par: Parallelism) {
         let (kdim, n) = (self.k * self.k * self.cin, self.cout);
         let m = dst.len() / n;
-        assert_eq!(lhs.len(), m * kdim, "cpu_trunk: im2col tile size");
+        assert_eq!(lhs.len(), m * kdim, "CPU trunk: im2col tile size");
         // SAFETY: dst is m x n row-major, lhs m x kdim row-major (asserted), weight kdim x n
         // row-major; without read_dst dst is only written.
         unsafe {
-            crate::linear::gemm_call(
+            gemm_call(
                 [m, n, kdim],
                 (dst.as_mut_ptr(), n),
                 false,
@@ -288,9 +303,9 @@ impl PackedConv {
                 col
             };
             let par = if split_columns {
-                gemm::Parallelism::Rayon(threads)
+                Parallelism::Rayon(threads)
             } else {
-                gemm::Parallelism::None
+                Parallelism::None
             };
             self.gemm_tile(lhs, dst, par);
             let res = residual.map(|r| &r.data[start * n..(start + m) * n]);
@@ -415,15 +430,11 @@ struct PackedBlock {
 }
 
 impl PackedBlock {
-    fn new(b: &BasicBlock) -> Result<Self, ModelError> {
+    fn new(b: &BlockWeights) -> Result<Self, ModelError> {
         Ok(Self {
             conv1: PackedConv::new(&b.conv1)?,
             conv2: PackedConv::new(&b.conv2)?,
-            downsample: b
-                .downsample
-                .as_ref()
-                .map(|d| PackedConv::new(&d.conv))
-                .transpose()?,
+            downsample: b.downsample.as_ref().map(PackedConv::new).transpose()?,
         })
     }
 
@@ -444,40 +455,16 @@ pub struct CpuVisionTrunk {
 }
 
 impl CpuVisionTrunk {
-    /// Packs a backbone whose batch norms are folded (`ResNet18::fold_batch_norm`) and the
-    /// projection that follows it.
-    pub fn new(backbone: &ResNet18, proj: &Conv2d) -> Result<Self, ModelError> {
-        let all_folded = std::iter::once(&backbone.bn1)
-            .chain(
-                backbone
-                    .layer1
-                    .iter()
-                    .chain(&backbone.layer2)
-                    .chain(&backbone.layer3)
-                    .chain(&backbone.layer4)
-                    .flat_map(|b| {
-                        [&b.bn1, &b.bn2]
-                            .into_iter()
-                            .chain(b.downsample.as_ref().map(|d| &d.bn))
-                    }),
-            )
-            .all(|bn| bn.folded);
-        if !all_folded {
-            return Err(ModelError::Config(
-                "CPU trunk: fold the batch norms before packing the backbone".into(),
-            ));
-        }
+    /// Packs the trunk's weights (`ResNet18::trunk_weights` hands them over).
+    pub fn new(weights: &TrunkWeights) -> Result<Self, ModelError> {
         Ok(Self {
-            conv1: PackedConv::new(&backbone.conv1)?,
-            blocks: backbone
-                .layer1
+            conv1: PackedConv::new(&weights.conv1)?,
+            blocks: weights
+                .blocks
                 .iter()
-                .chain(&backbone.layer2)
-                .chain(&backbone.layer3)
-                .chain(&backbone.layer4)
                 .map(PackedBlock::new)
                 .collect::<Result<_, _>>()?,
-            proj: PackedConv::new(proj)?,
+            proj: PackedConv::new(&weights.proj)?,
         })
     }
 
@@ -518,51 +505,28 @@ fn to_vec(data: TensorData, what: &str) -> Result<Vec<f32>, ModelError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::backbone::FrozenBatchNorm2d;
-    use burn::module::Param;
-    use burn::nn::conv::Conv2dConfig;
-    use burn::tensor::Distribution;
-
-    fn randomize(bn: &mut FrozenBatchNorm2d, device: &Device) {
-        let c = bn.weight.dims()[0];
-        let r = |lo, hi| {
-            Param::from_tensor(Tensor::<1>::random(
-                [c],
-                Distribution::Uniform(lo, hi),
-                device,
-            ))
-        };
-        bn.weight = r(0.5, 1.5);
-        bn.bias = r(-0.5, 0.5);
-        bn.running_mean = r(-0.2, 0.2);
-        bn.running_var = r(0.5, 2.0);
-    }
 
     /// Winograd, both tile sizes, against im2col on one convolution: odd sizes (partial
     /// tiles), two images, residual and ReLU.
     #[test]
     fn winograd_matches_im2col() {
-        let device = Device::flex();
-        let mut conv = Conv2dConfig::new([32, 48], [3, 3])
-            .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
-            .init(&device);
         // Fixed weights in the range of the default init (±1/sqrt(fan-in)): drawn from the
         // process-wide generator, the other tests' draws changed them from run to run, and with
         // them the rounding this tolerance is set against.
-        let w: Vec<f32> = (0..48 * 32 * 9)
+        let weight: Vec<f32> = (0..48 * 32 * 9)
             .map(|i| ((i * 7919 % 1000) as f32 / 500.0 - 1.0) / (32.0 * 9.0f32).sqrt())
             .collect();
-        conv.weight = Param::from_tensor(Tensor::from_data(
-            TensorData::new(w, [48, 32, 3, 3]),
-            &device,
-        ));
         let bias: Vec<f32> = (0..48).map(|i| (i % 7) as f32 * 0.02 - 0.06).collect();
-        conv.bias = Some(Param::from_tensor(Tensor::from_data(
-            TensorData::new(bias, [48]),
-            &device,
-        )));
-        let packed = PackedConv::new(&conv).unwrap();
-        let weight = to_vec(conv.weight.val().into_data(), "weight").unwrap();
+        let packed = PackedConv::new(&ConvWeights {
+            cout: 48,
+            cin: 32,
+            k: 3,
+            stride: 1,
+            pad: 1,
+            weight: weight.clone(),
+            bias: Some(bias),
+        })
+        .unwrap();
         // 17x23: one block of tiles; 61x77: several blocks (for both tile sizes), in parallel.
         for (n, h, w) in [(2, 17, 23), (1, 61, 77)] {
             let map = |c: usize, seed: f32| FeatureMap {
@@ -591,62 +555,6 @@ mod tests {
                     );
                 }
             }
-        }
-    }
-
-    /// Our trunk against burn's convolutions on the same folded weights, at odd sizes (the
-    /// padding and stride edges) and with two images (the batch edge).
-    #[test]
-    fn matches_the_burn_backbone() {
-        let device = Device::flex();
-        let mut net = ResNet18::new(&device);
-        randomize(&mut net.bn1, &device);
-        for b in net
-            .layer1
-            .iter_mut()
-            .chain(&mut net.layer2)
-            .chain(&mut net.layer3)
-            .chain(&mut net.layer4)
-        {
-            randomize(&mut b.bn1, &device);
-            randomize(&mut b.bn2, &device);
-            if let Some(d) = &mut b.downsample {
-                randomize(&mut d.bn, &device);
-            }
-        }
-        let proj = Conv2dConfig::new([512, 32], [1, 1]).init(&device);
-        let unpacked = CpuVisionTrunk::new(&net, &proj);
-        assert!(unpacked.is_err(), "an unfolded backbone must be refused");
-        net.fold_batch_norm();
-        let trunk = CpuVisionTrunk::new(&net, &proj).unwrap();
-        // 37x53: layer4's maps (2x2, 8 pixels for the two images) and the projection stream
-        // through the weights. 97x131: layer1's maps (25x33) take the Winograd path, with
-        // partial tiles. 480x640, ALOHA's camera: F(4x4, 3x3) on layers 1-3 (layer1 in blocks
-        // per core, the others one block split by point), F(2x2, 3x3) on layer4.
-        for [h, w] in [[37, 53], [97, 131], [480, 640]] {
-            let x = Tensor::<4>::random([2, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
-            let feat = net.forward(x.clone());
-            let [n, d, fh, fw] = proj.forward(feat).dims();
-            let want = proj
-                .forward(net.forward(x.clone()))
-                .reshape([n, d, fh * fw])
-                .swap_dims(1, 2)
-                .into_data()
-                .try_to_vec::<f32>()
-                .unwrap();
-            let (got, hw) = trunk.forward(x, &device).unwrap();
-            assert_eq!(hw, [fh, fw]);
-            assert_eq!(got.dims(), [n, fh * fw, d]);
-            let got = got.into_data().try_to_vec::<f32>().unwrap();
-            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
-            let err = got
-                .iter()
-                .zip(&want)
-                .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-            assert!(
-                err <= 1e-4 * scale.max(1.0),
-                "{h}x{w}: max abs err {err} (scale {scale})"
-            );
         }
     }
 }

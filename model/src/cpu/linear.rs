@@ -1,7 +1,7 @@
 //! Linear layers on the CPU, as a backend extension ([`TrainLinear`]): `x · W + b`, optionally
 //! followed by ReLU, forward and backward on the `gemm` crate with no serial pass over the
 //! output. Training runs every linear through it; inference every linear of more rows than
-//! [`crate::cpu_linear`] streams (the encoder's image tokens, the decoder's 100 queries).
+//! [`super::streamed`] streams (the encoder's image tokens, the decoder's 100 queries).
 //!
 //! Through burn, a training step's linear is a tracked matmul and a tracked bias add, and burn-flex
 //! allocates every matmul output as `vec![0u8; n]` and then copies it into an aligned buffer: a
@@ -25,11 +25,11 @@ use burn::backend::{Autodiff, Backend, Flex, TensorMetadata, backend_extension};
 use burn::module::Param;
 use burn::nn::Linear;
 use burn::tensor::activation::relu;
-use burn::tensor::{DType, Device, Tensor, TensorData};
+use burn::tensor::{DType, Device, Tensor};
 use rayon::prelude::*;
 
-use crate::cpu_conv::{f32s, in_place};
-use crate::winograd::SharedOut;
+use super::base::{f32s, in_place, tensor};
+use super::gemm::gemm_into;
 
 /// Rows per parallel task of the elementwise passes.
 const ROW_BLOCK: usize = 64;
@@ -106,116 +106,6 @@ pub trait TrainLinear: Backend {
     ) -> (FloatTensor<Self>, FloatTensor<Self>);
 }
 
-/// `(dst +)= lhs[m, k] · rhs[k, n]` into the `m x n` floats at `dst` (row-major, rows `dst.1`
-/// apart), the operands given by (slice, column stride, row stride); on rayon's threads when
-/// `parallel`, else on this one.
-///
-/// # Safety
-/// `dst` must be valid for writes of those floats, and for reads too when `read_dst`. Without
-/// `read_dst` every one of them is written and none is read (also for `k = 0`: zeros), so they
-/// may be uninitialized.
-pub(crate) unsafe fn gemm_into(
-    [m, n, k]: [usize; 3],
-    (dst, dst_rs): (*mut f32, usize),
-    read_dst: bool,
-    lhs: (&[f32], usize, usize),
-    rhs: (&[f32], usize, usize),
-    parallel: bool,
-) {
-    let span = |rows: usize, cols: usize, cs: usize, rs: usize| {
-        (rows.max(1) - 1) * rs + (cols.max(1) - 1) * cs + 1
-    };
-    assert!(lhs.0.len() >= span(m, k, lhs.1, lhs.2));
-    assert!(rhs.0.len() >= span(k, n, rhs.1, rhs.2));
-    let threads = rayon::current_num_threads().max(1);
-    if parallel && threads > 1 && n >= SPLIT_MIN_COLUMNS * threads && m <= n {
-        // Column blocks (multiples of 16 floats), one single-threaded gemm each: every thread
-        // packs only its block of rhs, and all of lhs, so only where lhs is the smaller
-        // operand (m <= n: inference's few hundred rows; not training's thousands of rows
-        // into 512 columns). The gemm crate's own split measured 5-35% slower on the
-        // transformer's inference shapes alone (100 or 302 rows by 512 or 3200), and whole
-        // chunks 3-6% slower (medians of 19, alternating in one process).
-        let block = n.div_ceil(threads).next_multiple_of(16);
-        let out = SharedOut(dst);
-        (0..n.div_ceil(block)).into_par_iter().for_each(|b| {
-            let (c0, c1) = (b * block, ((b + 1) * block).min(n));
-            // SAFETY: columns c0..c1 of dst, lhs and rhs's columns from c0 (inside the asserted
-            // span); each task writes its own columns of dst.
-            unsafe {
-                gemm_call(
-                    [m, c1 - c0, k],
-                    ({ out }.0.add(c0), dst_rs),
-                    read_dst,
-                    lhs,
-                    (rhs.0.as_ptr().add(c0 * rhs.1), rhs.1, rhs.2),
-                    gemm::Parallelism::None,
-                );
-            }
-        });
-        return;
-    }
-    let parallelism = if parallel {
-        gemm::Parallelism::Rayon(threads)
-    } else {
-        gemm::Parallelism::None
-    };
-    // SAFETY: the asserts keep the operands' indices inside their slices; dst as the caller
-    // promises.
-    unsafe {
-        gemm_call(
-            [m, n, k],
-            (dst, dst_rs),
-            read_dst,
-            lhs,
-            (rhs.0.as_ptr(), rhs.1, rhs.2),
-            parallelism,
-        );
-    }
-}
-
-/// Products at least this many columns wide per thread are split by columns across the
-/// threads ([`gemm_into`]).
-const SPLIT_MIN_COLUMNS: usize = 128;
-
-/// The gemm crate's call, `lhs` from a slice and `rhs` from a pointer, with the parallelism
-/// given (the CPU trunk picks its own per im2col tile).
-///
-/// # Safety
-/// As [`gemm_into`], with `rhs` valid for the reads its strides make.
-pub(crate) unsafe fn gemm_call(
-    [m, n, k]: [usize; 3],
-    (dst, dst_rs): (*mut f32, usize),
-    read_dst: bool,
-    lhs: (&[f32], usize, usize),
-    rhs: (*const f32, usize, usize),
-    parallelism: gemm::Parallelism,
-) {
-    // SAFETY: as the caller promises.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst,
-            1,
-            dst_rs as isize,
-            read_dst,
-            lhs.0.as_ptr(),
-            lhs.1 as isize,
-            lhs.2 as isize,
-            rhs.0,
-            rhs.1 as isize,
-            rhs.2 as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            parallelism,
-        );
-    }
-}
-
 /// Whether an `m x n x k` product is worth both threads.
 fn parallel([m, n, k]: [usize; 3]) -> bool {
     m * n * k >= PARALLEL_FLOPS
@@ -248,10 +138,6 @@ fn with_last(x: &FlexTensor, d: usize) -> Vec<usize> {
         *last = d;
     }
     dims
-}
-
-fn tensor(values: Vec<f32>, dims: Vec<usize>) -> FlexTensor {
-    FlexTensor::from_data(TensorData::new(values, dims))
 }
 
 impl TrainLinear for Flex {
@@ -435,6 +321,7 @@ mod tests {
     use super::*;
     use burn::module::Param;
     use burn::nn::LinearConfig;
+    use burn::tensor::TensorData;
 
     fn vals<const D: usize>(t: Tensor<D>) -> Vec<f32> {
         t.into_data().try_into_vec::<f32>().unwrap()

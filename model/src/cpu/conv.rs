@@ -58,8 +58,9 @@ use burn::nn::conv::Conv2d;
 use burn::tensor::{DType, Device, Tensor, TensorData};
 use rayon::prelude::*;
 
-use crate::cpu_trunk::{WINOGRAD_MIN_PIXELS, winograd_tile};
-use crate::winograd::{self, SharedOut};
+use super::base::{SharedOut, f32s, in_place, tensor};
+use super::gemm::{Parallelism, gemm_call, gemm_slice};
+use super::winograd::{self, WINOGRAD_MIN_PIXELS, winograd_tile};
 
 /// At most this many floats of im2col matrix per gemm group (64 MB); a group has at least one
 /// image. The unit tests use a small bound so that they see groups of one and of several images.
@@ -275,26 +276,13 @@ fn conv_forward(g: &Geometry, x: &FlexTensor, weight: &FlexTensor) -> Vec<f32> {
                 // (rows p apart), inside y and disjoint from every other tile's; w is
                 // Cout x K row-major and col K x tn row-major, as given.
                 unsafe {
-                    gemm::gemm(
-                        g.cout,
-                        tn,
-                        g.k(),
-                        { out }.0.add(j * g.cout * p + oys.start * ow),
-                        1,
-                        p as isize,
+                    gemm_call(
+                        [g.cout, tn, g.k()],
+                        ({ out }.0.add(j * g.cout * p + oys.start * ow), p),
                         false,
-                        w.as_ptr(),
-                        1,
-                        g.k() as isize,
-                        col.as_ptr(),
-                        1,
-                        tn as isize,
-                        0.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
+                        (&w, 1, g.k()),
+                        (col.as_ptr(), 1, tn),
+                        Parallelism::None,
                     );
                 }
             });
@@ -305,7 +293,7 @@ fn conv_forward(g: &Geometry, x: &FlexTensor, weight: &FlexTensor) -> Vec<f32> {
         let col = g.im2col(&x, images.clone());
         let mut y_cn = Scratch::take(g.cout * n);
         // Y[Cout, N] = W[Cout, K] · col[K, N]
-        gemm(
+        gemm_slice(
             [g.cout, n, g.k()],
             (&mut y_cn, n, false),
             (&w, 1, g.k()),
@@ -432,7 +420,7 @@ impl TrainConv for Flex {
             let dy_cn = g.gather_images(&dy, images.clone());
             let mut dcol = Scratch::take(g.k() * n);
             // dcol[K, N] = W^T[K, Cout] · dY[Cout, N]
-            gemm(
+            gemm_slice(
                 [g.k(), n, g.cout],
                 (&mut dcol, n, false),
                 (&w, g.k(), 1),
@@ -477,7 +465,7 @@ impl TrainConv for Flex {
                 weight_grad_t([g.k(), g.cout, n], &col, &dy_cn, &mut dw_t, i > 0);
             } else {
                 // dW[Cout, K] (+)= dY[Cout, N] · col^T[N, K]
-                gemm(
+                gemm_slice(
                     [g.cout, g.k(), n],
                     (&mut dw, g.k(), i > 0),
                     (&dy_cn, 1, n),
@@ -775,62 +763,6 @@ fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
     });
 }
 
-/// A Flex tensor's values, contiguous (a copy only when they are not).
-pub(crate) fn f32s(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
-    match t.as_slice::<f32>() {
-        Some(s) => std::borrow::Cow::Borrowed(s),
-        None => std::borrow::Cow::Owned(
-            t.to_contiguous()
-                .into_data()
-                .try_into_vec::<f32>()
-                .expect("act_conv2d is only called on f32 tensors"),
-        ),
-    }
-}
-
-/// `t`'s values changed by `apply`: in its own buffer when no other tensor holds it (a copy of
-/// a large gradient costs tens of ms), else in a copy.
-pub(crate) fn in_place(mut t: FlexTensor, apply: impl FnOnce(&mut [f32])) -> FlexTensor {
-    if let (Some((start, end)), DType::F32) = (t.layout().contiguous_offsets(), t.dtype())
-        && let Some(storage) = t.try_storage_mut::<f32>()
-    {
-        apply(&mut storage[start..end]);
-        return t;
-    }
-    let mut v = f32s(&t).into_owned();
-    apply(&mut v);
-    FlexTensor::from_data(TensorData::new(v, t.shape()))
-}
-
-pub(crate) fn tensor<const D: usize>(values: Vec<f32>, shape: [usize; D]) -> FlexTensor {
-    FlexTensor::from_data(TensorData::new(values, shape))
-}
-
-/// `dst[m, n] (+)= lhs[m, k] · rhs[k, n]`, dst row-major with row stride `dst.1` (added to when
-/// `dst.2`), the operands given by (slice, column stride, row stride) so a transpose is a swap of
-/// strides; on rayon's threads when `parallel`, else on this one.
-fn gemm(
-    [m, n, k]: [usize; 3],
-    dst: (&mut [f32], usize, bool),
-    lhs: (&[f32], usize, usize),
-    rhs: (&[f32], usize, usize),
-    parallel: bool,
-) {
-    assert!(dst.0.len() >= (m.max(1) - 1) * dst.1 + n);
-    // SAFETY: the assert keeps the m x n block (rows dst.1 apart) inside the slice, which is
-    // initialized, so it may be read too; gemm_into checks the operands.
-    unsafe {
-        crate::linear::gemm_into(
-            [m, n, k],
-            (dst.0.as_mut_ptr(), dst.1),
-            dst.2,
-            lhs,
-            rhs,
-            parallel,
-        );
-    }
-}
-
 /// `dW^T[K, Cout] = Σ col · dY^T` on a large map, from im2col tiles ([`Geometry::col_tile`])
 /// rather than the whole matrix: the batch's tiles are cut into fixed runs, one per
 /// partial sum, each run's tiles added into its partial in order by single-threaded gemms
@@ -856,7 +788,7 @@ fn weight_grad_tiled(g: &Geometry, x: &[f32], dy: &[f32], dst: &mut [f32]) {
                 let oys = g.col_tile(&phased, j, t, &mut col);
                 let tn = oys.len() * ow;
                 // dW^T[K, Cout] (+)= col[K, tn] · dY^T[tn, Cout]
-                gemm(
+                gemm_slice(
                     [k, cout, tn],
                     (part, cout, n > 0),
                     (&col, 1, tn),
@@ -903,7 +835,7 @@ fn weight_grad_t(
 ) {
     let chunks = (n / WEIGHT_GRAD_CHUNK_PIXELS).clamp(1, WEIGHT_GRAD_CHUNKS);
     if chunks == 1 {
-        gemm(
+        gemm_slice(
             [k, cout, n],
             (dst, cout, accumulate),
             (col, 1, n),
@@ -919,7 +851,7 @@ fn weight_grad_t(
         .enumerate()
         .for_each(|(c, part)| {
             let (p0, p1) = (c * per, ((c + 1) * per).min(n));
-            gemm(
+            gemm_slice(
                 [k, cout, p1 - p0],
                 (part, cout, false),
                 (&col[p0..], 1, n),

@@ -15,6 +15,9 @@
 
 use rayon::prelude::*;
 
+use super::base::SharedOut;
+use super::gemm::gemm_into;
+
 /// Channels per step of the transforms: fixed-size arrays the compiler vectorizes. Both
 /// channel counts must be multiples of it ([`supports`]).
 const LANES: usize = 16;
@@ -39,6 +42,17 @@ const SMALL_WEIGHTS_FLOATS: usize = 512 * 1024;
 /// Whether a 3x3 stride-1 convolution with these channel counts can take this path.
 pub fn supports(cin: usize, cout: usize) -> bool {
     cin.is_multiple_of(LANES) && cout.is_multiple_of(LANES)
+}
+
+/// Maps of at least this many pixels per image take the Winograd path (on smaller ones, im2col
+/// measured as fast or faster).
+pub(crate) const WINOGRAD_MIN_PIXELS: usize = 256;
+
+/// F(4x4, 3x3), but F(2x2, 3x3) on layer4 (512 channels): there the two measured about as fast
+/// (`cargo run -p act-model --example time_conv3x3`), and F(2x2, 3x3)'s transformed weights are
+/// 16/9 of the originals instead of 36/9 (about 110 MB less for layer4).
+pub(crate) fn winograd_tile(cout: usize) -> Tile {
+    if cout >= 512 { Tile::F2 } else { Tile::F4 }
 }
 
 /// The 1D transforms of one tile size: `M` outputs from `N = M + 2` inputs. The 2D transforms
@@ -257,13 +271,6 @@ fn transform_weights<const M: usize, const N: usize, T: Transform<M, N>>(
     u
 }
 
-/// A pointer that parallel tasks write disjoint elements through (here and in `cpu_conv`).
-#[derive(Clone, Copy)]
-pub(crate) struct SharedOut(pub(crate) *mut f32);
-// SAFETY: only used where every task writes its own elements (see the users).
-unsafe impl Send for SharedOut {}
-unsafe impl Sync for SharedOut {}
-
 /// One NHWC image in, one out: shapes and the epilogue.
 pub struct Conv<'a> {
     pub h: usize,
@@ -377,7 +384,7 @@ impl Conv<'_> {
             // cout floats from t * points * cout + p * cout: inside m, apart from every other
             // point's.
             unsafe {
-                crate::linear::gemm_into(
+                gemm_into(
                     [tiles, cout, cin],
                     ({ m }.0.add(p * cout), points * cout),
                     false,

@@ -1,0 +1,75 @@
+//! The process around the network: the compute device by name, running on rayon's pool, and
+//! the peak memory the benchmarks report.
+
+use crate::ModelError;
+
+/// The process's peak resident set (VmHWM), in MB.
+pub fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .map(|l| l.to_string())
+        })
+        .and_then(|l| {
+            l.split_whitespace()
+                .nth(1)
+                .and_then(|kb| kb.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// The compute device by name: `cpu` (burn Flex) or `wgpu` (when built with the `wgpu` feature).
+/// Every binary's `--device` goes through here.
+pub fn device(name: &str) -> Result<burn::tensor::Device, ModelError> {
+    match name {
+        "cpu" => Ok(burn::tensor::Device::flex()),
+        #[cfg(feature = "wgpu")]
+        "wgpu" => Ok(burn::tensor::Device::wgpu(
+            burn::tensor::DeviceKind::DefaultDevice,
+        )),
+        #[cfg(not(feature = "wgpu"))]
+        "wgpu" => Err(ModelError::Config(
+            "this binary was built without the `wgpu` feature (cargo build --features wgpu)".into(),
+        )),
+        other => Err(ModelError::Config(format!(
+            "device `{other}`: expected cpu or wgpu"
+        ))),
+    }
+}
+
+/// Runs `f` on a worker thread of rayon's pool (the global one, or the current one), the caller
+/// waiting once for the whole of it.
+///
+/// Called from outside the pool, every parallel op (burn-flex's, the gemm crate's, ours) is
+/// injected into the pool and its caller parked on a latch until a worker has finished it: a
+/// sleep and a wake-up per op, hundreds per training step. From a worker the op's jobs go on that
+/// worker's own queue and it works on them itself.
+pub fn on_rayon_worker<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() {
+        return f();
+    }
+    rayon::join(f, || ()).0
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn on_rayon_worker_runs_on_a_pool_thread_and_returns() {
+        assert_eq!(rayon::current_thread_index(), None);
+        let (index, sum) = super::on_rayon_worker(|| {
+            use rayon::prelude::*;
+            let sum: u64 = (0..1000u64).into_par_iter().sum();
+            (rayon::current_thread_index(), sum)
+        });
+        assert!(index.is_some());
+        assert_eq!(sum, 499_500);
+        // Already on a worker: runs in place.
+        let nested = super::on_rayon_worker(|| {
+            let outer = rayon::current_thread_index();
+            (outer, super::on_rayon_worker(rayon::current_thread_index))
+        });
+        assert_eq!(nested.0, nested.1);
+    }
+}
