@@ -317,3 +317,63 @@ pub fn convert_aloha(_: &Path, _: &Path, _: Option<f64>, _: String, _: bool) -> 
         "act-data was built without the `hdf5` feature; rebuild with it (needs libhdf5-dev)".into(),
     ))
 }
+
+fn to_json_line(v: &impl serde::Serialize) -> Result<String> {
+    Ok(
+        serde_json::to_string_pretty(v).map_err(|e| crate::DataError::Invalid(e.to_string()))?
+            + "\n",
+    )
+}
+
+/// What `act-data convert --from rlds` prints.
+pub fn rlds_import_summary(r: &crate::rlds::ImportReport, json: bool) -> Result<String> {
+    if json {
+        return to_json_line(r);
+    }
+    let mut s = format!(
+        "wrote {}: {} episodes, {} frames at {} fps, from RLDS `{}` {} split `{}` ({} shards)\n",
+        r.output.display(),
+        r.episodes,
+        r.frames,
+        r.fps,
+        r.name,
+        r.version,
+        r.split,
+        r.shards.len()
+    );
+    for (k, f) in &r.mapping {
+        let _ = writeln!(s, "  {k:<40} -> {f}");
+    }
+    if !r.skipped.is_empty() {
+        let _ = writeln!(
+            s,
+            "  not imported: {} (--map KEY=FEATURE imports one)",
+            r.skipped.join(", ")
+        );
+    }
+    Ok(s)
+}
+
+/// What `act-data export --to rlds` prints.
+pub fn rlds_export_summary(r: &crate::rlds::ExportReport, json: bool) -> Result<String> {
+    if json {
+        return to_json_line(r);
+    }
+    let mut s = format!(
+        "wrote {}: RLDS `{}` {}, {} episodes, {} frames, {} shards, {:.1} MB\n",
+        r.output.display(),
+        r.name,
+        r.version,
+        r.episodes,
+        r.frames,
+        r.shards.len(),
+        r.bytes as f64 / (1024.0 * 1024.0)
+    );
+    for (f, k) in &r.mapping {
+        let _ = writeln!(s, "  {f:<40} -> {k}");
+    }
+    if !r.skipped.is_empty() {
+        let _ = writeln!(s, "  not exported: {}", r.skipped.join(", "));
+    }
+    Ok(s)
+}

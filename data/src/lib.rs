@@ -12,6 +12,7 @@
 //! - [`audit`] checks timestamps (jitter, gaps, counts, drift); [`repair`] fixes or rejects
 //!   episodes into a new dataset; `aloha` (feature `hdf5`) imports ALOHA HDF5 episodes; [`card`]
 //!   writes the dataset card; [`validate`] judges the normalized actions.
+//! - [`rlds`] converts RLDS (TFDS TFRecord) datasets to LeRobot and back.
 
 #[cfg(feature = "hdf5")]
 pub mod aloha;
@@ -28,6 +29,7 @@ pub mod info;
 pub mod plot;
 pub mod progress;
 pub mod repair;
+pub mod rlds;
 pub mod sample;
 pub mod stats;
 pub mod synthetic;

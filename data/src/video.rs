@@ -170,21 +170,10 @@ pub fn encode_frames(
             message: format!("ffmpeg encode failed ({status}): {}", err_text.trim()),
         });
     }
-    readable(&tmp);
+    crate::error::readable(tmp.as_file());
     tmp.persist(path)
         .map_err(|e| DataError::io(path, e.error))?;
     Ok(())
-}
-
-/// tempfile creates 0600 files; a video is as readable as any other file written here.
-fn readable(tmp: &tempfile::NamedTempFile) {
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        let _ = tmp
-            .as_file()
-            .set_permissions(std::fs::Permissions::from_mode(0o644));
-    }
 }
 
 /// Decodes an encoded image (PNG, JPEG) into packed RGB24 of the expected size.
@@ -270,7 +259,7 @@ pub fn concat_mp4(parts: &[std::path::PathBuf], out: &Path) -> Result<()> {
             ),
         });
     }
-    readable(&tmp);
+    crate::error::readable(tmp.as_file());
     tmp.persist(out).map_err(|e| DataError::io(out, e.error))?;
     Ok(())
 }

@@ -193,3 +193,71 @@ fn convert_aloha_hdf5_writes_a_dataset() {
     assert_eq!(v["fps"], 50.0);
     assert_eq!(v["tasks"], serde_json::json!(["transfer the cube"]));
 }
+
+#[test]
+fn rlds_convert_and_export_through_the_command() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = tmp.path().join("imported");
+    let out = act_data(&[
+        "convert",
+        "--from",
+        "rlds",
+        fixture("rlds_tfds").to_str().unwrap(),
+        ds.to_str().unwrap(),
+        "--png",
+        "--map",
+        "steps/observation/wrist_image=",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["episodes"], 3);
+    assert_eq!(v["frames"], 22);
+    assert!(
+        v["skipped"]
+            .as_array()
+            .unwrap()
+            .contains(&serde_json::json!("steps/observation/wrist_image")),
+        "{v}"
+    );
+    let rlds = tmp.path().join("rlds");
+    let out = act_data(&[
+        "export",
+        "--to",
+        "rlds",
+        ds.to_str().unwrap(),
+        rlds.to_str().unwrap(),
+        "--image-format",
+        "jpeg",
+        "--name",
+        "my_robot",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(rlds.join("my_robot-train.tfrecord-00000-of-00001").exists());
+    let features = std::fs::read_to_string(rlds.join("features.json")).unwrap();
+    assert!(features.contains("\"jpeg\"") && !features.contains("wrist_image"));
+    // An unknown step key in --map is an error naming it.
+    let out = act_data(&[
+        "convert",
+        "--from",
+        "rlds",
+        fixture("rlds_tfds").to_str().unwrap(),
+        tmp.path().join("x").to_str().unwrap(),
+        "--map",
+        "observation/joints=observation.state",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("steps/observation/joints") && err.contains("features.json"),
+        "{err}"
+    );
+}

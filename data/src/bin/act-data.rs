@@ -107,23 +107,75 @@ enum Command {
         resample: Option<f64>,
     },
     /// Convert episodes from another format into a LeRobot v3.0 dataset.
+    ///
+    /// aloha-hdf5: a folder of episode_N.hdf5 files. rlds: a TFDS dataset directory
+    /// (NAME/VERSION/ with dataset_info.json, features.json and TFRecord shards). By default
+    /// steps/observation/state becomes observation.state, every image under steps/observation/
+    /// observation.images.<name>, steps/action action, and steps/language_instruction the task;
+    /// --map changes that.
     Convert {
         /// Source format.
         #[arg(long = "from", value_enum)]
         from: SourceFormat,
-        /// Input folder (for aloha-hdf5: episode_N.hdf5 files).
+        /// Input folder.
         input: PathBuf,
         /// Output dataset directory (must not exist).
         output: PathBuf,
-        /// Frames per second (default: the files' control_freq, else 50).
+        /// Frames per second. aloha-hdf5: default the files' control_freq, else 50. rlds (which
+        /// has no timestamps): default `fps` in the dataset's metadata.json, else required.
         #[arg(long)]
         fps: Option<f64>,
-        /// Task description stored with every frame.
-        #[arg(long, default_value = "ALOHA task")]
-        task: String,
+        /// Task description stored with every frame (rlds: for episodes without a
+        /// language_instruction). Default: "ALOHA task" for aloha-hdf5, the dataset's name for
+        /// rlds.
+        #[arg(long)]
+        task: Option<String>,
         /// Store cameras as PNG in the parquet instead of mp4.
         #[arg(long)]
         png: bool,
+        /// rlds: the split to convert.
+        #[arg(long, default_value = "train")]
+        split: String,
+        /// rlds: STEP_KEY=FEATURE, e.g. `observation/joint_pos=observation.state`,
+        /// `observation/wrist_rgb=observation.images.wrist`, `natural_language_instruction=task`.
+        /// Several keys to one feature are concatenated in order (`action/world_vector=action
+        /// action/gripper=action`); `KEY=` drops a default. Repeatable.
+        #[arg(long = "map", value_name = "KEY=FEATURE", value_parser = parse_map)]
+        maps: Vec<(String, String)>,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Export a LeRobot dataset to another format.
+    ///
+    /// rlds: a TFDS dataset directory that `tfds.builder_from_directory(OUT).as_dataset(
+    /// split="train")` reads without act-rs: observations under steps/observation/, the action,
+    /// is_first/is_last/is_terminal, reward (the dataset's next.reward, else 1 on the last step
+    /// of an episode recorded as a success, else 0), discount 1 and the task as
+    /// language_instruction; fps, the source and the normalization statistics in metadata.json.
+    Export {
+        /// Target format.
+        #[arg(long = "to", value_enum)]
+        to: TargetFormat,
+        /// LeRobot dataset directory.
+        dataset: PathBuf,
+        /// Output directory (must not exist).
+        output: PathBuf,
+        /// How camera frames are encoded.
+        #[arg(long, value_enum, default_value = "png")]
+        image_format: ImageFormatArg,
+        /// JPEG quality (1-100).
+        #[arg(long, default_value_t = 95)]
+        jpeg_quality: u8,
+        /// TFDS dataset name (default: the dataset folder's name in snake_case).
+        #[arg(long)]
+        name: Option<String>,
+        /// Shard size in MB (TFDS's default aim is 200).
+        #[arg(long, default_value_t = 200.0)]
+        shard_mb: f64,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
     },
     /// Plot an episode's first action chunks per dimension, with the camera frame at each chunk start.
     Plot {
@@ -146,6 +198,26 @@ enum Command {
 enum SourceFormat {
     /// The original ACT / ALOHA layout: /observations/{qpos,qvel,images/<cam>}, /action.
     AlohaHdf5,
+    /// RLDS as TFDS writes it (Open X-Embodiment, RT-X, Octo).
+    Rlds,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum TargetFormat {
+    /// RLDS as TFDS writes it.
+    Rlds,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum ImageFormatArg {
+    /// Lossless.
+    Png,
+    /// Smaller; within the codec's error.
+    Jpeg,
+}
+
+fn parse_map(s: &str) -> Result<(String, String), String> {
+    act_data::rlds::parse_map(s)
 }
 
 fn main() -> ExitCode {
@@ -277,14 +349,58 @@ fn run(args: Args) -> Result<ExitCode> {
             }
         }
         Command::Convert {
-            from: SourceFormat::AlohaHdf5,
+            from,
             input,
             output,
             fps,
             task,
             png,
+            split,
+            maps,
+            json,
+        } => match from {
+            SourceFormat::AlohaHdf5 => {
+                let task = task.unwrap_or_else(|| "ALOHA task".into());
+                print!("{}", cli::convert_aloha(&input, &output, fps, task, png)?);
+            }
+            SourceFormat::Rlds => {
+                let cfg = act_data::rlds::ImportConfig {
+                    fps,
+                    split,
+                    maps,
+                    task,
+                    image_storage: if png {
+                        act_data::writer::ImageStorage::Png
+                    } else {
+                        act_data::writer::ImageStorage::Video
+                    },
+                };
+                let report = act_data::rlds::import(&input, &output, &cfg)?;
+                print!("{}", cli::rlds_import_summary(&report, json)?);
+            }
+        },
+        Command::Export {
+            to: TargetFormat::Rlds,
+            dataset,
+            output,
+            image_format,
+            jpeg_quality,
+            name,
+            shard_mb,
+            json,
         } => {
-            print!("{}", cli::convert_aloha(&input, &output, fps, task, png)?);
+            let cfg = act_data::rlds::ExportConfig {
+                image_format: match image_format {
+                    ImageFormatArg::Png => act_data::rlds::ImageFormat::Png,
+                    ImageFormatArg::Jpeg => act_data::rlds::ImageFormat::Jpeg,
+                },
+                jpeg_quality,
+                name,
+                shard_bytes: (shard_mb * 1024.0 * 1024.0).max(1.0) as u64,
+                ..Default::default()
+            };
+            let report = act_data::rlds::export(&dataset, &output, &cfg)?;
+            print!("{}", cli::rlds_export_summary(&report, json)?);
         }
         Command::Plot {
             dataset,

@@ -57,7 +57,10 @@ impl Panels {
     /// in groups of 16 was slower than the gemm: 6.1-7.9 ms against 5.3-6.7 for the decoder.)
     pub(crate) fn stream(&self, x: &[f32], rows: usize) -> Vec<f32> {
         let (k, n) = (self.d_in, self.d_out);
-        assert!(rows <= STREAM_MAX_ROWS, "streamed linear: {rows} rows to stream");
+        assert!(
+            rows <= STREAM_MAX_ROWS,
+            "streamed linear: {rows} rows to stream"
+        );
         // The rows transposed, `[k][rows]`: a step of the kernel reads one run of them.
         let mut xt = vec![0f32; k * rows];
         for (r, xr) in x.chunks_exact(k).take(rows).enumerate() {
