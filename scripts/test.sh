@@ -9,4 +9,6 @@ bash evals/setup-sim.sh
 bash infer/setup-client.sh
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/act-rs/target}"
 cargo test --workspace
-cargo test -p act-infer --features wgpu --test wgpu
+# The wgpu backend (inference and training against the CPU), with burn's kernel fusion off and on.
+cargo test -p act-infer -p act-train --features act-infer/wgpu-backend,act-train/wgpu-backend --test wgpu
+cargo test -p act-infer -p act-train --features act-infer/wgpu,act-train/wgpu --test wgpu

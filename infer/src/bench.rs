@@ -1,6 +1,7 @@
 //! `act-infer bench`: latency of one chunk prediction and of `select_action` per control tick, in
 //! both execution modes, with first-call time and peak RSS. Benchmarks print medians; tests never
-//! time anything.
+//! time anything. A chunk is timed until its actions are read back to the host, so on a GPU the
+//! time is the device's work done, not queued.
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -48,6 +49,11 @@ pub struct BenchReport {
     pub first_call_ms: f64,
     pub peak_rss_mb: f64,
     pub device: String,
+    /// On wgpu: the adapter (name, graphics API, driver) and whether kernels are fused.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub adapter: Option<act_model::runtime::Adapter>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fusion: Option<bool>,
     pub threads: usize,
     pub iters: usize,
     pub config: String,
@@ -128,6 +134,10 @@ pub fn run(
         select_queue: Latency::from(queue),
         first_call_ms,
         peak_rss_mb: peak_rss_mb(),
+        adapter: (device == "wgpu")
+            .then(act_model::runtime::default_wgpu_adapter)
+            .flatten(),
+        fusion: (device == "wgpu").then_some(act_model::runtime::FUSION),
         device,
         threads,
         iters,

@@ -1,7 +1,7 @@
 //! The wgpu backend (Mesa's software Vulkan where there is no GPU) against the CPU backend:
 //! a LeRobot checkpoint's rollout, and a two-camera network's actions, within 1e-3.
 //! Runs with `cargo test -p act-infer --features wgpu`.
-#![cfg(feature = "wgpu")]
+#![cfg(feature = "wgpu-backend")]
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

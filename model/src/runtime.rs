@@ -25,11 +25,11 @@ pub fn peak_rss_mb() -> f64 {
 pub fn device(name: &str) -> Result<burn::tensor::Device, ModelError> {
     match name {
         "cpu" => Ok(burn::tensor::Device::flex()),
-        #[cfg(feature = "wgpu")]
+        #[cfg(feature = "wgpu-backend")]
         "wgpu" => Ok(burn::tensor::Device::wgpu(
             burn::tensor::DeviceKind::DefaultDevice,
         )),
-        #[cfg(not(feature = "wgpu"))]
+        #[cfg(not(feature = "wgpu-backend"))]
         "wgpu" => Err(ModelError::Config(
             "this binary was built without the `wgpu` feature (cargo build --features wgpu)".into(),
         )),
@@ -38,6 +38,59 @@ pub fn device(name: &str) -> Result<burn::tensor::Device, ModelError> {
         ))),
     }
 }
+
+/// One graphics adapter wgpu finds on this machine.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Adapter {
+    pub name: String,
+    /// The graphics API: Vulkan, Metal, Dx12, Gl.
+    pub backend: String,
+    /// DiscreteGpu, IntegratedGpu, VirtualGpu, Cpu (a software rasterizer such as lavapipe).
+    pub device_type: String,
+    pub driver: String,
+    pub driver_info: String,
+}
+
+/// The adapters wgpu finds, on every graphics API it was built with. burn's default wgpu device
+/// takes the first API that has a real GPU (else the first with a software one), and there the
+/// first adapter of the kind asked for. Empty without the `wgpu` feature.
+pub fn wgpu_adapters() -> Vec<Adapter> {
+    #[cfg(feature = "wgpu-backend")]
+    {
+        let backends = wgpu::Backends::all();
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor {
+            backends,
+            ..wgpu::InstanceDescriptor::new_without_display_handle()
+        });
+        futures_lite::future::block_on(instance.enumerate_adapters(backends))
+            .iter()
+            .map(|a| {
+                let i = a.get_info();
+                Adapter {
+                    name: i.name,
+                    backend: format!("{:?}", i.backend),
+                    device_type: format!("{:?}", i.device_type),
+                    driver: i.driver,
+                    driver_info: i.driver_info,
+                }
+            })
+            .collect()
+    }
+    #[cfg(not(feature = "wgpu-backend"))]
+    Vec::new()
+}
+
+/// The adapter burn's default wgpu device comes up on, by the rule [`wgpu_adapters`] gives.
+pub fn default_wgpu_adapter() -> Option<Adapter> {
+    let all = wgpu_adapters();
+    all.iter()
+        .find(|a| a.device_type != "Cpu")
+        .or_else(|| all.first())
+        .cloned()
+}
+
+/// Whether this build fuses the wgpu backend's kernels.
+pub const FUSION: bool = cfg!(feature = "fusion");
 
 /// Runs `f` on a worker thread of rayon's pool (the global one, or the current one), the caller
 /// waiting once for the whole of it.

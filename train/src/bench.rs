@@ -25,12 +25,18 @@ pub struct TrainBench {
     pub step_p90_ms: f64,
     pub samples_per_s: f64,
     /// Medians of the step's phases: forward with the loss, backward, clipping with the update
-    /// (the CPU runs eagerly, so each phase is done when its call returns).
+    /// (the CPU runs eagerly, so each phase is done when its call returns; on a GPU the device is
+    /// synchronized at each phase's end, so a phase is timed when its work is done, not queued).
     pub forward_ms: f64,
     pub backward_ms: f64,
     pub optimizer_ms: f64,
     pub peak_rss_mb: f64,
     pub device: String,
+    /// On wgpu: the adapter (name, graphics API, driver) and whether kernels are fused.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub adapter: Option<act_model::runtime::Adapter>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fusion: Option<bool>,
 }
 
 fn random_input(c: &ActConfig, cams: &[(String, [usize; 3])], b: usize, d: &Device) -> ActInput {
@@ -85,6 +91,14 @@ fn run_on_worker(
     device: &Device,
 ) -> Result<TrainBench, TrainError> {
     let ad = device.clone().autodiff();
+    let on_cpu = device.clone().inner() == Device::flex();
+    let sync = || -> Result<(), TrainError> {
+        if !on_cpu {
+            ad.sync()
+                .map_err(|e| TrainError::Device(format!("in a training step: {e:?}")))?;
+        }
+        Ok(())
+    };
     ad.seed(0);
     let mut model = Act::new(config, &ad)?;
     let mut optim = AdamW::new(AdamWConfig {
@@ -100,6 +114,7 @@ fn run_on_worker(
     let mut phases = [(); 3].map(|_| Vec::with_capacity(steps + 1));
     for _ in 0..=steps {
         let input = random_input(config, cameras, batch_size, &ad);
+        sync()?;
         let t = Instant::now();
         let out = model.forward(&input, true, None)?;
         let (Some(target), Some(pad)) = (input.action.clone(), input.action_is_pad.clone()) else {
@@ -112,13 +127,15 @@ fn run_on_worker(
             out.latent.as_ref(),
             config.kl_weight,
         );
+        sync()?;
         let forward_end = t.elapsed();
         let mut grads = GradientsParams::from_grads(loss.loss.backward(), &model);
+        sync()?;
         let backward_end = t.elapsed();
-        let norm = global_grad_norm(&model, &mut grads);
+        let norm = global_grad_norm(&model, &mut grads)?;
         model = optim.step(lr, model, grads, clip_coefficient(norm, 10.0));
-        // Wait for the device: the step is done when the weights are.
-        let _ = model.action_head.weight.val().into_data();
+        // The step is done when the weights are.
+        sync()?;
         let end = t.elapsed();
         let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
         times.push(ms(end));
@@ -150,5 +167,9 @@ fn run_on_worker(
         optimizer_ms,
         peak_rss_mb: act_model::runtime::peak_rss_mb(),
         device: format!("{device:?}"),
+        adapter: (!on_cpu)
+            .then(act_model::runtime::default_wgpu_adapter)
+            .flatten(),
+        fusion: (!on_cpu).then_some(act_model::runtime::FUSION),
     })
 }

@@ -64,6 +64,10 @@ pub enum TrainError {
     },
     #[error("{0}")]
     Invalid(String),
+    /// The compute device failed (on a GPU: out of memory, a buffer larger than it allows, a
+    /// lost device).
+    #[error("the device failed {0}")]
+    Device(String),
     #[error(transparent)]
     Data(#[from] act_data::DataError),
     #[error(transparent)]

@@ -59,8 +59,12 @@ pub struct AdamW {
     fused: bool,
 }
 
-/// The global L2 norm of all gradients (torch's `total_norm` with norm_type 2).
-pub fn global_grad_norm<M: Module>(module: &M, grads: &mut GradientsParams) -> f64 {
+/// The global L2 norm of all gradients (torch's `total_norm` with norm_type 2); an error when the
+/// device fails to compute it (on a GPU: out of memory, a lost device).
+pub fn global_grad_norm<M: Module>(
+    module: &M,
+    grads: &mut GradientsParams,
+) -> Result<f64, crate::TrainError> {
     struct Norm<'a> {
         grads: &'a mut GradientsParams,
         parts: Vec<Tensor<1>>,
@@ -91,9 +95,13 @@ pub fn global_grad_norm<M: Module>(module: &M, grads: &mut GradientsParams) -> f
     module.visit(&mut n);
     let mut sq = n.sum_sq;
     if !n.parts.is_empty() {
-        sq += Tensor::cat(n.parts, 0).sum().into_scalar::<f32>() as f64;
+        sq += Tensor::cat(n.parts, 0)
+            .sum()
+            .try_into_scalar::<f32>()
+            .map_err(|e| crate::TrainError::Device(format!("reading the gradient norm: {e:?}")))?
+            as f64;
     }
-    sq.sqrt()
+    Ok(sq.sqrt())
 }
 
 /// Whether the tensor's values can be worked on in place as f32 on the CPU (`into_data` does not
@@ -494,7 +502,7 @@ mod tests {
                 toy.head.weight.id,
                 t::<1>(&f, &format!("grad.{step}.head.weight"), &inner),
             );
-            let norm = global_grad_norm(&toy, &mut grads);
+            let norm = global_grad_norm(&toy, &mut grads).unwrap();
             let want_norm = f["norm"].1[step] as f64;
             assert!(
                 (norm - want_norm).abs() < 1e-5 * want_norm,
@@ -572,7 +580,7 @@ mod tests {
                 };
                 grads.register(m.backbone.weight.id, g(70_000).reshape([700, 100]));
                 grads.register(m.head.weight.id, g(33));
-                let norm = global_grad_norm(&m, &mut grads);
+                let norm = global_grad_norm(&m, &mut grads).unwrap();
                 let lr = GroupLr {
                     lr: 1e-3,
                     lr_backbone: 1e-4,

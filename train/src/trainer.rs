@@ -17,9 +17,9 @@ use act_data::chunk::ChunkConfig;
 use act_data::sample::{FrameSource, NoFrames};
 use act_model::loss::act_loss;
 use act_model::{Act, ActConfig};
-use burn::module::Module;
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Distribution, Tensor};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -40,6 +40,10 @@ pub struct RunOptions {
     pub stop: Option<Arc<AtomicBool>>,
     /// Show the progress bar (stderr).
     pub progress: bool,
+    /// Write the gradients of this step (1 = the first), before clipping, under LeRobot's
+    /// parameter names to `grads-step-N.safetensors` in the run directory: for comparing devices
+    /// or builds.
+    pub dump_grads: Option<u64>,
 }
 
 #[derive(Debug, Clone)]
@@ -58,6 +62,15 @@ pub fn device(kind: DeviceKind) -> Result<Device, TrainError> {
         DeviceKind::Cpu => "cpu",
         DeviceKind::Wgpu => "wgpu",
     })?)
+}
+
+/// Reads every float parameter once, so that lazily initialized ones take their values now.
+struct Materialize;
+
+impl ModuleVisitor for Materialize {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let _ = param.val();
+    }
 }
 
 /// Mixed into the seed of validation passes, so they draw other noise than training steps.
@@ -235,7 +248,12 @@ impl Run {
     fn go(mut self, resume: Option<&Path>, opts: &RunOptions) -> Result<Outcome, TrainError> {
         let t = self.cfg.training.clone();
         let ad = self.device.clone().autodiff();
-        ad.seed(t.seed);
+        // The initial weights and every step's VAE noise come from the CPU's seeded generator
+        // and move to the device, as PyTorch initializes on the CPU: one seed is one run on
+        // every device. (The data order is the loader's seeded ChaCha stream on any device.)
+        let cpu = Device::flex().autodiff();
+        let on_cpu = self.device == Device::flex();
+        cpu.seed(t.seed);
         let mut optim = AdamW::new(AdamWConfig {
             betas: t.betas,
             eps: t.eps,
@@ -276,7 +294,11 @@ impl Run {
                     .cfg
                     .pretrained_backbone()
                     .map_err(TrainError::Invalid)?;
-                Act::with_pretrained_backbone(&self.act_cfg, &ad, pretrained.as_deref())?
+                let m = Act::with_pretrained_backbone(&self.act_cfg, &cpu, pretrained.as_deref())?;
+                // burn draws a parameter's initial values on its first use, on the device it is
+                // on by then: draw them all now, on the CPU, in the module's order.
+                m.visit(&mut Materialize);
+                if on_cpu { m } else { m.fork(&ad) }
             }
         };
         let run_dir = self.cfg.output.dir.clone();
@@ -314,13 +336,20 @@ impl Run {
                 })??;
             iv.wait_s += wait.elapsed().as_secs_f64();
 
-            ad.seed(step_seed(t.seed, step));
+            let seed = step_seed(t.seed, step);
+            // On the CPU, the dropout masks follow from the same generator; burn's dropout on
+            // another device draws from that device's, seeded alike.
+            cpu.seed(seed);
+            if !on_cpu {
+                ad.seed(seed);
+            }
             let input = self.features.to_input(batch, &ad)?;
             let (target, pad) = match (&input.action, &input.action_is_pad) {
                 (Some(a), Some(p)) => (a.clone(), p.clone()),
                 _ => return Err(TrainError::Invalid("the batch has no action chunk".into())),
             };
-            let out = model.forward(&input, true, None)?;
+            let noise = self.latent_noise(target.dims()[0], &cpu, &ad);
+            let out = model.forward(&input, true, noise)?;
             let loss = act_loss(
                 target,
                 out.actions,
@@ -328,7 +357,7 @@ impl Run {
                 out.latent.as_ref(),
                 self.act_cfg.kl_weight,
             );
-            let values = scalars(&loss);
+            let values = scalars(&loss)?;
             let (lv, l1, kld) = (values[0], values[1], values.get(2).copied());
             if !lv.is_finite() {
                 return Err(TrainError::NonFinite {
@@ -338,7 +367,10 @@ impl Run {
                 });
             }
             let mut grads = GradientsParams::from_grads(loss.loss.backward(), &model);
-            let norm = global_grad_norm(&model, &mut grads);
+            if opts.dump_grads == Some(step + 1) {
+                self.dump_grads(&model, &grads, step + 1)?;
+            }
+            let norm = global_grad_norm(&model, &mut grads)?;
             if !norm.is_finite() {
                 return Err(TrainError::NonFinite {
                     step: step + 1,
@@ -441,6 +473,50 @@ impl Run {
         Ok(dir)
     }
 
+    /// The VAE's `[batch, latent_dim]` standard normal noise, drawn on the CPU (`cpu`, seeded
+    /// by the caller) and moved to `device`; `None` without a VAE.
+    fn latent_noise(&self, batch: usize, cpu: &Device, device: &Device) -> Option<Tensor<2>> {
+        self.act_cfg.use_vae.then(|| {
+            let eps = Tensor::random(
+                [batch, self.act_cfg.latent_dim],
+                Distribution::Normal(0.0, 1.0),
+                cpu,
+            );
+            if cpu.clone().inner() == device.clone().inner() {
+                eps
+            } else {
+                eps.to_device(device)
+            }
+        })
+    }
+
+    /// Writes `grads` under LeRobot's parameter names (the buffers, which have none, as zeros).
+    fn dump_grads(
+        &self,
+        model: &Act,
+        grads: &GradientsParams,
+        step: u64,
+    ) -> Result<(), TrainError> {
+        struct ToGrads<'a>(&'a GradientsParams);
+        impl ModuleMapper for ToGrads<'_> {
+            fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+                let g = self
+                    .0
+                    .get::<D>(p.id)
+                    .unwrap_or_else(|| p.val().zeros_like());
+                Param::initialized(p.id, g.to_device(&Device::flex()))
+            }
+        }
+        let g = model.valid().map(&mut ToGrads(grads));
+        let path = self
+            .cfg
+            .output
+            .dir
+            .join(format!("grads-step-{step}.safetensors"));
+        act_model::weights::write_safetensors_f32(&path, &g.lerobot_state_dict(), None)?;
+        Ok(())
+    }
+
     /// The loss on held-out episodes, as the original ACT validates: the VAE encoder on, dropout
     /// off, the latent noise seeded.
     fn validate(&self, model: &Act, step: u64) -> Result<Option<Record>, TrainError> {
@@ -454,14 +530,15 @@ impl Run {
             .take(self.cfg.training.val_batches.max(1))
             .enumerate()
         {
-            self.device
-                .seed(step_seed(self.cfg.training.seed ^ VAL_SEED, i as u64));
+            let cpu = Device::flex();
+            cpu.seed(step_seed(self.cfg.training.seed ^ VAL_SEED, i as u64));
             let input = self.features.to_input(batch?, &self.device)?;
             let (Some(target), Some(pad)) = (input.action.clone(), input.action_is_pad.clone())
             else {
                 continue;
             };
-            let out = model.forward(&input, true, None)?;
+            let noise = self.latent_noise(target.dims()[0], &cpu, &self.device);
+            let out = model.forward(&input, true, noise)?;
             let l = act_loss(
                 target,
                 out.actions,
@@ -469,7 +546,7 @@ impl Run {
                 out.latent.as_ref(),
                 self.act_cfg.kl_weight,
             );
-            let v = scalars(&l);
+            let v = scalars(&l)?;
             loss += v[0];
             l1 += v[1];
             kld += v.get(2).copied().unwrap_or(0.0);
@@ -495,17 +572,18 @@ impl Run {
     }
 }
 
-/// [loss, l1, kld?] read back in one transfer.
-fn scalars(l: &act_model::loss::ActLoss) -> Vec<f64> {
+/// [loss, l1, kld?] read back in one transfer; an error when the device failed computing them.
+fn scalars(l: &act_model::loss::ActLoss) -> Result<Vec<f64>, TrainError> {
     let mut parts = vec![l.loss.clone(), l.l1.clone()];
     if let Some(k) = &l.kld {
         parts.push(k.clone());
     }
-    Tensor::cat(parts, 0)
-        .into_data()
-        .convert::<f64>()
+    let data = Tensor::cat(parts, 0)
+        .try_into_data()
+        .map_err(|e| TrainError::Device(format!("reading the loss: {e:?}")))?;
+    data.convert::<f64>()
         .try_to_vec::<f64>()
-        .unwrap_or_default()
+        .map_err(|e| TrainError::Device(format!("reading the loss: {e:?}")))
 }
 
 #[cfg(test)]

@@ -41,6 +41,10 @@ enum ModeArg {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The GPU adapters wgpu finds here (name, graphics API, type, driver), one JSON object per
+    /// line, `"default": true` on the one `--device wgpu` uses. Nothing found is an error that
+    /// says why (a binary without the `wgpu` feature, or no Vulkan/Metal/DX12 driver).
+    Devices,
     /// Predict action chunks for a batch of observations (LeRobot batch key names, robot units,
     /// images float [B, 3, H, W] in [0, 1]); writes `action` [B, chunk, A].
     Predict {
@@ -202,6 +206,30 @@ fn main() -> Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Args::parse().command {
+        Command::Devices => {
+            if !cfg!(feature = "wgpu-backend") {
+                anyhow::bail!(
+                    "this binary was built without the `wgpu` feature (cargo build --release --features wgpu)"
+                );
+            }
+            let all = act_model::runtime::wgpu_adapters();
+            if all.is_empty() {
+                anyhow::bail!(
+                    "wgpu finds no adapter: no Vulkan, Metal or DX12 driver is installed (Linux: a GPU driver with its Vulkan ICD, or Mesa's lavapipe for a software one)"
+                );
+            }
+            let default = act_model::runtime::default_wgpu_adapter();
+            for a in all {
+                let mut v = serde_json::to_value(&a)?;
+                v["default"] = serde_json::json!(
+                    default
+                        .as_ref()
+                        .is_some_and(|d| d.name == a.name && d.backend == a.backend)
+                );
+                v["fusion"] = serde_json::json!(act_model::runtime::FUSION);
+                println!("{v}");
+            }
+        }
         Command::Predict {
             checkpoint,
             input,
@@ -277,6 +305,15 @@ fn main() -> Result<()> {
                     );
                 }
                 println!("peak RSS          {:8.0} MB", r.peak_rss_mb);
+                if let Some(a) = &r.adapter {
+                    println!(
+                        "adapter           {} ({}, {}), fusion {}",
+                        a.name,
+                        a.backend,
+                        a.driver,
+                        if r.fusion == Some(true) { "on" } else { "off" }
+                    );
+                }
             }
         }
         Command::Serve {

@@ -51,6 +51,10 @@ struct RunArgs {
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
+    /// Write step N's gradients (before clipping, under LeRobot's parameter names) to
+    /// OUTPUT_DIR/grads-step-N.safetensors: to compare devices or builds.
+    #[arg(long, value_name = "N")]
+    dump_grads: Option<u64>,
 }
 
 #[derive(Subcommand)]
@@ -76,6 +80,10 @@ enum Command {
         /// CPU threads (default: one per core).
         #[arg(long)]
         threads: Option<usize>,
+        /// `cpu`, or `wgpu` (a binary built with `--features wgpu`; steps timed once the device
+        /// has finished them).
+        #[arg(long, default_value = "cpu", value_parser = ["cpu", "wgpu"])]
+        device: String,
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
@@ -112,6 +120,7 @@ fn main() -> Result<()> {
             batch_size,
             steps,
             threads,
+            device,
             json,
         }) => {
             if let Some(n) = threads {
@@ -130,7 +139,7 @@ fn main() -> Result<()> {
                 name,
                 batch_size,
                 steps,
-                &burn::tensor::Device::flex(),
+                &act_model::runtime::device(&device)?,
             )?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
@@ -150,6 +159,15 @@ fn main() -> Result<()> {
                     r.samples_per_s,
                     r.peak_rss_mb
                 );
+                if let Some(a) = &r.adapter {
+                    println!(
+                        "  on {} ({}, {}), fusion {}",
+                        a.name,
+                        a.backend,
+                        a.driver,
+                        if r.fusion == Some(true) { "on" } else { "off" }
+                    );
+                }
             }
             Ok(())
         }
@@ -187,6 +205,7 @@ fn run(a: RunArgs) -> Result<()> {
             resume: a.resume.clone(),
             stop: Some(stop),
             progress: !a.quiet,
+            dump_grads: a.dump_grads,
         },
     )?;
     if a.json {
