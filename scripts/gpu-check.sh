@@ -2,7 +2,8 @@
 # One prepared check of act-rs on a machine with a GPU, from prebuilt binaries (no Rust, no
 # network): the adapters wgpu finds, the inference bench at the three presets, the training bench
 # at 480x640 with batch 8 and 32, and a short training on a bundled dataset whose loss must fall.
-# Writes OUT/gpu-check.json (everything) and prints a short table. At most about 8 minutes.
+# Writes OUT/gpu-check.json (everything) and prints a short table. Every step has a time limit
+# (30 + 3 x 50 + 2 x 75 + 130 s): at most about 8 minutes even where each one runs out.
 #
 # Build the binaries where Rust is (README, "Train on a GPU"), copy them with this repository's
 # configs/, tests/fixtures/v30_mixed and scripts/, then on the GPU machine:
@@ -51,7 +52,7 @@ run_json() {
 }
 
 echo "== adapters" | tee -a "$LOG"
-ADAPTERS=$(timeout 60 "$INFER" devices 2>> "$LOG")
+ADAPTERS=$(timeout 30 "$INFER" devices 2>> "$LOG")
 if [ -z "$ADAPTERS" ]; then
   WHY=$(tail -n 1 "$LOG" | tr '"\\' "  ")
   ADAPTERS_JSON="{\"error\": \"$WHY\"}"
@@ -67,14 +68,14 @@ command -v vulkaninfo > /dev/null && vulkaninfo --summary >> "$LOG" 2>&1
 echo "== inference bench (wgpu)"
 declare -A INF
 for p in state-only aloha96x128 aloha; do
-  INF[$p]=$(run_json "infer-$p" 120 "$INFER" bench --device wgpu --preset "$p" --iters "$ITERS" --json)
+  INF[$p]=$(run_json "infer-$p" 50 "$INFER" bench --device wgpu --preset "$p" --iters "$ITERS" --json)
   echo "$p: ${INF[$p]}" | cut -c1-200
 done
 
 echo "== training bench (wgpu, 480x640)"
 declare -A TRB
 for b in 8 32; do
-  TRB[$b]=$(run_json "train-$b" 150 "$TRAIN" bench --device wgpu --preset aloha --batch-size "$b" --steps "$TSTEPS" --json)
+  TRB[$b]=$(run_json "train-$b" 75 "$TRAIN" bench --device wgpu --preset aloha --batch-size "$b" --steps "$TSTEPS" --json)
   echo "batch $b: ${TRB[$b]}" | cut -c1-200
 done
 
@@ -82,7 +83,7 @@ echo "== training ($TRAIN_STEPS steps, 96x128 recipe, bundled dataset)"
 RUN="$OUT/train-run"
 rm -rf "$RUN" "$OUT/frame-cache"
 START=$(date +%s)
-timeout 240 "$TRAIN" --config configs/aloha_sim_vision_96x128.toml --quiet --json \
+timeout 130 "$TRAIN" --config configs/aloha_sim_vision_96x128.toml --quiet --json \
   --set "dataset.path=\"tests/fixtures/v30_mixed\"" \
   --set 'dataset.cameras=["observation.images.wrist"]' \
   --set "dataset.cache_dir=\"$OUT/frame-cache\"" \
