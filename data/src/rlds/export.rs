@@ -238,11 +238,20 @@ pub fn export(dataset: &Path, out: &Path, cfg: &ExportConfig) -> Result<ExportRe
     let mut shard: Option<(BufWriter<std::fs::File>, u64)> = None;
     let mut total_bytes = 0u64;
     let mut frames = 0;
+    let mut exported = 0;
     let reward = ds.numeric.get("next.reward");
     let success = ds.numeric.get("next.success");
     let bar = crate::progress::bar(ds.episodes.len() as u64, "episodes", "exporting RLDS");
     for (e, ep) in ds.episodes.iter().enumerate() {
         let (from, n) = (ep.dataset_from_index, ep.length);
+        if n == 0 {
+            tracing::warn!(
+                episode = ep.episode_index,
+                "an episode with no frames: not exported"
+            );
+            bar.inc(1);
+            continue;
+        }
         let mut f: BTreeMap<String, Feature> = BTreeMap::new();
         for (key, k, dim) in &numeric {
             let col = &ds.numeric[key];
@@ -336,6 +345,7 @@ pub fn export(dataset: &Path, out: &Path, cfg: &ExportConfig) -> Result<ExportRe
         total_bytes += written;
         *shard_lengths.last_mut().expect("one shard open") += 1;
         frames += n;
+        exported += 1;
         tracing::debug!(episode = e, bytes = bytes.len(), "exported");
         bar.inc(1);
     }
@@ -358,7 +368,7 @@ pub fn export(dataset: &Path, out: &Path, cfg: &ExportConfig) -> Result<ExportRe
         "fileFormat": "tfrecord",
         "description": format!(
             "Exported by act-data from the LeRobot dataset {} ({} episodes, {} frames at {} fps).",
-            ds.root.display(), ds.episodes.len(), frames, ds.fps()
+            ds.root.display(), exported, frames, ds.fps()
         ),
         "moduleName": "act_data.rlds",
         "releaseNotes": {cfg.version.clone(): "Exported by act-data."},
@@ -402,7 +412,7 @@ pub fn export(dataset: &Path, out: &Path, cfg: &ExportConfig) -> Result<ExportRe
         output: out.to_path_buf(),
         name,
         version: cfg.version.clone(),
-        episodes: ds.episodes.len(),
+        episodes: exported,
         frames,
         shards,
         bytes: total_bytes,
