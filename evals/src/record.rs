@@ -179,39 +179,116 @@ pub fn record(
     cfg: &RecordConfig,
     progress: Option<&indicatif::ProgressBar>,
 ) -> Result<RecordReport, EvalError> {
+    record_parallel(std::slice::from_mut(sim), cfg, progress)
+}
+
+/// Attempts a worker may run ahead of the oldest one not yet written, per worker: bounds the
+/// episodes held in memory (each 15 MB of frames per camera at 96x128, 370 MB at 480x640).
+const LOOKAHEAD_PER_SIM: usize = 2;
+
+/// [`record`] with one simulator process per element of `sims`, attempts handed out by seed.
+/// Episodes are written in seed order and the first `episodes` successes kept, so the dataset is
+/// the one a single process would write (a seeded episode repeats exactly in any process).
+pub fn record_parallel(
+    sims: &mut [Sim],
+    cfg: &RecordConfig,
+    progress: Option<&indicatif::ProgressBar>,
+) -> Result<RecordReport, EvalError> {
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    if sims.is_empty() {
+        return Err(EvalError::Invalid("recording needs a simulator".into()));
+    }
     let mut wc = WriterConfig::new(ALOHA_FPS, features(cfg));
     wc.robot_type = Some("aloha".into());
     let mut writer = DatasetWriter::create(&cfg.out, wc)?;
     let mut results = Vec::new();
     let mut kept = 0;
-    for k in 0..cfg.max_attempts.max(cfg.episodes) {
-        if kept == cfg.episodes {
-            break;
+    let attempts = cfg.max_attempts.max(cfg.episodes);
+    let window = LOOKAHEAD_PER_SIM * sims.len();
+    let (next, written, stop) = (
+        AtomicUsize::new(0),
+        AtomicUsize::new(0),
+        AtomicBool::new(false),
+    );
+    let (tx, rx) = crossbeam_channel::unbounded::<(usize, Result<Demo, EvalError>)>();
+    std::thread::scope(|scope| -> Result<(), EvalError> {
+        for sim in sims.iter_mut() {
+            let (tx, next, written, stop) = (tx.clone(), &next, &written, &stop);
+            scope.spawn(move || {
+                loop {
+                    let k = next.fetch_add(1, Ordering::SeqCst);
+                    if k >= attempts {
+                        return;
+                    }
+                    while k >= written.load(Ordering::SeqCst) + window {
+                        if stop.load(Ordering::SeqCst) {
+                            return;
+                        }
+                        std::thread::sleep(std::time::Duration::from_millis(20));
+                    }
+                    if stop.load(Ordering::SeqCst) {
+                        return;
+                    }
+                    let demo = demonstrate(sim, cfg, cfg.seed + k as u64);
+                    let failed = demo.is_err();
+                    if tx.send((k, demo)).is_err() || failed {
+                        return;
+                    }
+                }
+            });
         }
-        let seed = cfg.seed + k as u64;
-        let demo = demonstrate(sim, cfg, seed)?;
-        let success = demo.max_reward >= 4.0;
-        let keep = success || cfg.keep_failed;
-        if keep {
-            writer.add_episode(demo.data)?;
-            kept += 1;
-        }
-        results.push(EpisodeResult {
-            seed,
-            max_reward: demo.max_reward,
-            success,
-            kept: keep,
-        });
-        if let Some(b) = progress {
-            b.set_position(kept as u64);
-            let ok = results.iter().filter(|r| r.success).count();
-            b.set_message(format!(
-                "{} demos, {ok}/{} scripted successes",
-                cfg.task.name(),
-                results.len()
-            ));
-        }
-    }
+        drop(tx);
+        let mut pending: BTreeMap<usize, Result<Demo, EvalError>> = BTreeMap::new();
+        let outcome = (|| {
+            for k in 0..attempts {
+                if kept == cfg.episodes {
+                    break;
+                }
+                let demo = loop {
+                    if let Some(d) = pending.remove(&k) {
+                        break d;
+                    }
+                    match rx.recv() {
+                        Ok((i, d)) => {
+                            pending.insert(i, d);
+                        }
+                        Err(_) => {
+                            return Err(EvalError::Invalid(format!(
+                                "the recording workers stopped before attempt {k}"
+                            )));
+                        }
+                    }
+                }?;
+                let seed = cfg.seed + k as u64;
+                let success = demo.max_reward >= 4.0;
+                let keep = success || cfg.keep_failed;
+                if keep {
+                    writer.add_episode(demo.data)?;
+                    kept += 1;
+                }
+                written.store(k + 1, Ordering::SeqCst);
+                results.push(EpisodeResult {
+                    seed,
+                    max_reward: demo.max_reward,
+                    success,
+                    kept: keep,
+                });
+                if let Some(b) = progress {
+                    b.set_position(kept as u64);
+                    let ok = results.iter().filter(|r| r.success).count();
+                    b.set_message(format!(
+                        "{} demos, {ok}/{} scripted successes",
+                        cfg.task.name(),
+                        results.len()
+                    ));
+                }
+            }
+            Ok(())
+        })();
+        // Workers finish the attempt they are in, then see the flag.
+        stop.store(true, Ordering::SeqCst);
+        outcome
+    })?;
     if kept == 0 {
         return Err(EvalError::Invalid(format!(
             "no demonstration succeeded in {} attempts; nothing to write to {}",

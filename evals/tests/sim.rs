@@ -130,3 +130,46 @@ fn scripted_demonstrations_succeed_and_make_a_valid_dataset() {
     assert_eq!(prov["render_quality"], "fastest");
     s.close().unwrap();
 }
+
+/// Two simulator processes write the dataset one writes: the same episodes, in seed order, with
+/// the same frames and numbers (a failed attempt in the middle shifts nothing).
+#[test]
+fn parallel_recording_writes_the_sequential_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = |out: &str| RecordConfig {
+        task: Task::TransferCube,
+        episodes: 3,
+        seed: 10,
+        max_attempts: 8,
+        keep_failed: false,
+        cameras: vec!["top".into()],
+        size: (24, 32),
+        quality: Quality::Fastest,
+        out: dir.path().join(out),
+    };
+    let mut one = sim();
+    let a = record(&mut one, &cfg("one"), None).unwrap();
+    let mut two = [sim(), sim()];
+    let b = act_eval::record::record_parallel(&mut two, &cfg("two"), None).unwrap();
+    let seeds = |r: &act_eval::record::RecordReport| {
+        r.episodes
+            .iter()
+            .map(|e| (e.seed, e.kept))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(seeds(&a), seeds(&b));
+    let (x, y) = (
+        act_data::LeRobotDataset::open(dir.path().join("one")).unwrap(),
+        act_data::LeRobotDataset::open(dir.path().join("two")).unwrap(),
+    );
+    assert_eq!(x.num_frames(), y.num_frames());
+    assert_eq!(x.numeric, y.numeric);
+    let n = x.num_frames();
+    for (ep_x, ep_y) in x.episodes.iter().zip(&y.episodes) {
+        assert_eq!(ep_x.length, ep_y.length);
+    }
+    assert_eq!(
+        x.frames("observation.images.top", n - 5, 5, None).unwrap(),
+        y.frames("observation.images.top", n - 5, 5, None).unwrap()
+    );
+}

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use act_eval::record::{RecordConfig, record};
+use act_eval::record::{RecordConfig, record_parallel};
 use act_eval::rollout::{RolloutConfig, execution, rollout};
 use act_eval::sim::{Quality, Sim, SimConfig, Task};
 use act_infer::Controller;
@@ -100,6 +100,10 @@ enum Command {
         /// Give up after this many attempts (default: twice --episodes).
         #[arg(long)]
         max_attempts: Option<usize>,
+        /// Simulator processes recording in parallel (rendering is CPU-bound: up to one per
+        /// core). The dataset is the same as with one: episodes are written in seed order.
+        #[arg(long, default_value_t = 1)]
+        jobs: usize,
         /// The last line printed is {"attempted", "succeeded", "kept", "dataset"}.
         #[arg(long)]
         json: bool,
@@ -181,6 +185,7 @@ fn main() -> Result<()> {
             quality,
             keep_failed,
             max_attempts,
+            jobs,
             json,
         } => {
             if episodes == 0 {
@@ -197,11 +202,20 @@ fn main() -> Result<()> {
                 quality: quality.into(),
                 out,
             };
-            let mut sim = Sim::start(SimConfig::discover()?)?;
+            if jobs == 0 {
+                anyhow::bail!("--jobs must be at least 1");
+            }
+            let sim_cfg = SimConfig::discover()?;
+            let mut sims = (0..jobs)
+                .map(|_| Sim::start(sim_cfg.clone()))
+                .collect::<Result<Vec<_>, _>>()?;
             let bar = act_data::progress::bar(episodes as u64, "episodes", "recording");
-            let r = record(&mut sim, &cfg, Some(&bar)).context("recording demonstrations")?;
+            let r =
+                record_parallel(&mut sims, &cfg, Some(&bar)).context("recording demonstrations")?;
             bar.finish_and_clear();
-            sim.close()?;
+            for sim in sims {
+                sim.close()?;
+            }
             println!(
                 "{}: {} of {} scripted demonstrations succeeded ({} failed), {} kept in {}",
                 cfg.task.name(),
