@@ -1,14 +1,18 @@
 #!/usr/bin/env bash
 # The test suite: installs the system packages, the MuJoCo simulator (evals/setup-sim.sh) and the
-# real openpi websocket client (infer/setup-client.sh), runs every workspace test on the CPU
-# backend, then the wgpu backend's tests (Mesa's software Vulkan where there is no GPU).
+# real openpi websocket client (infer/setup-client.sh), runs every workspace test: the CPU
+# backend's, the simulator's, and the wgpu backend's with kernel fusion off and on (Mesa's
+# software Vulkan where there is no GPU).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-system.sh
 bash evals/setup-sim.sh
 bash infer/setup-client.sh
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/act-rs/target}"
-cargo test --workspace
-# The wgpu backend (inference and training against the CPU), with burn's kernel fusion off and on.
-cargo test -p act-infer -p act-train --features act-infer/wgpu-backend,act-train/wgpu-backend --test wgpu
+# Every workspace test, the CPU backend's and the simulator's, in one build that also holds the
+# wgpu backend without kernel fusion, so its tests (inference and training against the CPU) run
+# here too: enabling wgpu changes the features of shared crates (serde, hashbrown, ...), so a
+# separate wgpu build would compile most of the dependency tree a second time.
+cargo test --workspace --features act-infer/wgpu-backend,act-train/wgpu-backend
+# The wgpu tests again with burn's kernel fusion on (rebuilds burn and cubecl only).
 cargo test -p act-infer -p act-train --features act-infer/wgpu,act-train/wgpu --test wgpu

@@ -7,7 +7,9 @@
 //! - [`scripted`]: the original ACT's scripted end-effector policies.
 //! - [`record`]: demonstrations into a dataset.
 //! - [`rollout`]: policy evaluation.
+//! - [`curve`]: success against training minutes, beside the published figures.
 
+pub mod curve;
 pub mod protocol;
 pub mod record;
 pub mod rollout;

@@ -44,6 +44,10 @@ pub struct RunOptions {
     /// parameter names to `grads-step-N.safetensors` in the run directory: for comparing devices
     /// or builds.
     pub dump_grads: Option<u64>,
+    /// Stop after this step (with a checkpoint), as if the run were interrupted there: the
+    /// schedule still spans `training.steps`, so a run trained in segments (`--until`, then
+    /// `--resume`) is the uninterrupted run.
+    pub until: Option<u64>,
 }
 
 #[derive(Debug, Clone)]
@@ -51,6 +55,8 @@ pub struct Outcome {
     pub run_dir: PathBuf,
     pub last_checkpoint: PathBuf,
     pub steps_done: u64,
+    /// `training.steps`: more than `steps_done` when the run stopped early (`until`, Ctrl-C).
+    pub steps_total: u64,
     /// The mean training loss over the last logged interval.
     pub last_loss: f64,
     pub interrupted: bool,
@@ -320,7 +326,8 @@ impl Run {
         let mut last_loss = f64::NAN;
         let mut interrupted = false;
         let batch_size = t.batch_size as f64;
-        while self.state.step < t.steps {
+        let end = opts.until.map_or(t.steps, |u| u.min(t.steps));
+        while self.state.step < end {
             let step = self.state.step;
             let epoch = step / bpe;
             iv.started.get_or_insert_with(Instant::now);
@@ -391,7 +398,7 @@ impl Run {
                 b.set_position(done);
                 b.set_message(format!("loss {lv:.4}"));
             }
-            if done.is_multiple_of(t.log_freq) || done == t.steps {
+            if done.is_multiple_of(t.log_freq) || done == end {
                 let secs = iv.started.map_or(0.0, |s| s.elapsed().as_secs_f64());
                 let n = iv.steps as f64;
                 last_loss = iv.loss / n;
@@ -419,7 +426,7 @@ impl Run {
             }
             let stop = opts.stop.as_ref().is_some_and(|s| s.load(Ordering::SeqCst));
             let periodic = t.save_freq > 0 && done.is_multiple_of(t.save_freq);
-            if periodic || stop || done == t.steps {
+            if periodic || stop || done == end {
                 let dir = self.save(&model, &optim)?;
                 if let Some(b) = &bar {
                     b.println(format!("step {done}: checkpoint {}", dir.display()));
@@ -451,6 +458,7 @@ impl Run {
             run_dir,
             last_checkpoint,
             steps_done: self.state.step,
+            steps_total: t.steps,
             last_loss,
             interrupted,
         })

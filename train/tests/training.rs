@@ -172,6 +172,47 @@ fn resume_continues_exactly() {
     assert!(String::from_utf8_lossy(&again.stderr).contains("--resume"));
 }
 
+/// A cosine run trained in segments (`--until 15`, `--resume --until 30`, `--resume`) is the
+/// uninterrupted run: the schedule spans training.steps whatever the segment.
+#[test]
+fn segments_train_the_uninterrupted_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = dataset(tmp.path(), 4);
+    let common = [
+        "--set",
+        "training.val_freq=0",
+        "--set",
+        "training.save_freq=0",
+        "--set",
+        "training.steps=40",
+        "--set",
+        "training.schedule=\"cosine\"",
+        "--set",
+        "training.warmup_steps=5",
+    ];
+    let full = tmp.path().join("full");
+    ok(&run(&ds, &full, &common));
+    let seg = tmp.path().join("seg");
+    let mut a = common.to_vec();
+    a.extend(["--until", "15"]);
+    let first = run(&ds, &seg, &a);
+    ok(&first);
+    assert!(
+        String::from_utf8_lossy(&first.stdout).contains("paused at step 15 of 40"),
+        "{}",
+        String::from_utf8_lossy(&first.stdout)
+    );
+    let s = seg.to_str().unwrap();
+    ok(&act_train(&["--resume", s, "--quiet", "--until", "30"]));
+    assert_eq!(train_losses(&seg).len(), 30);
+    ok(&act_train(&["--resume", s, "--quiet"]));
+    assert_eq!(
+        train_losses(&full),
+        train_losses(&seg),
+        "segmented losses differ"
+    );
+}
+
 /// Ctrl-C saves a checkpoint and exits; the run can then be resumed.
 #[test]
 fn interrupt_saves_a_checkpoint() {

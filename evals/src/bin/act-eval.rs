@@ -22,7 +22,8 @@ use clap::{Parser, Subcommand, ValueEnum};
         points. Rendering is headless (MUJOCO_GL=egl).\n\n\
         Examples:\n  act-eval record --task transfer_cube --episodes 50 --seed 0 --out data/transfer_cube\n  \
         act-eval record --task insertion --episodes 50 --cameras top --size 96x128 --out data/insertion_96x128\n  \
-        act-eval rollout --checkpoint outputs/run/checkpoints/last --task transfer_cube --episodes 50 --seed 1000 --videos 3"
+        act-eval rollout --checkpoint outputs/run/checkpoints/last --task transfer_cube --episodes 50 --seed 1000 --videos 3\n  \
+        act-eval curve --points out/vision-job/curve.jsonl --out out/vision-job/curve.png"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -157,6 +158,22 @@ enum Command {
         /// The last line printed is {"success_rate", "stage_rates", "mean_return", "episodes"}.
         #[arg(long)]
         json: bool,
+    },
+    /// Plots success rate against training wall-clock minutes beside the published figures, from
+    /// a JSON-lines file of evaluations (one {"step", "train_minutes", "success_rate",
+    /// "episodes", "seed", "label"} per line; scripts/vision-job.sh writes one).
+    Curve {
+        /// The evaluations, JSON lines.
+        #[arg(long)]
+        points: PathBuf,
+        /// The task whose published figures are drawn.
+        #[arg(long, value_enum, default_value = "transfer_cube")]
+        task: TaskArg,
+        #[arg(long, default_value = "success against training time")]
+        title: String,
+        /// The PNG to write.
+        #[arg(long)]
+        out: PathBuf,
     },
 }
 
@@ -321,6 +338,22 @@ fn main() -> Result<()> {
                     })
                 );
             }
+            Ok(())
+        }
+        Command::Curve {
+            points,
+            task,
+            title,
+            out,
+        } => {
+            let pts = act_eval::curve::read_points(&points)?;
+            act_eval::curve::plot_curve(&pts, task.into(), &title, &out)?;
+            println!(
+                "{} evaluations from {} -> {}",
+                pts.len(),
+                points.display(),
+                out.display()
+            );
             Ok(())
         }
     }

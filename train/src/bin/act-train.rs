@@ -23,6 +23,7 @@ use clap::{Parser, Subcommand, ValueEnum};
         Examples:\n  act-train --config configs/aloha_sim_state.toml\n  \
         act-train --config configs/aloha.toml --set training.steps=2000 --set output.dir=outputs/try\n  \
         act-train --resume outputs/try --set training.steps=4000\n  \
+        act-train --config configs/aloha_sim_state.toml --until 1000   (then --resume: same run)\n  \
         act-train export outputs/try/checkpoints/last --format lerobot exported/",
     args_conflicts_with_subcommands = true
 )]
@@ -55,6 +56,11 @@ struct RunArgs {
     /// OUTPUT_DIR/grads-step-N.safetensors: to compare devices or builds.
     #[arg(long, value_name = "N")]
     dump_grads: Option<u64>,
+    /// Stop after step STEP with a checkpoint; `--resume` continues later. The learning-rate
+    /// schedule still spans training.steps, so a run trained in segments equals the
+    /// uninterrupted run (e.g. to evaluate the policy between segments).
+    #[arg(long, value_name = "STEP")]
+    until: Option<u64>,
 }
 
 #[derive(Subcommand)]
@@ -206,6 +212,7 @@ fn run(a: RunArgs) -> Result<()> {
             stop: Some(stop),
             progress: !a.quiet,
             dump_grads: a.dump_grads,
+            until: a.until,
         },
     )?;
     if a.json {
@@ -215,19 +222,23 @@ fn run(a: RunArgs) -> Result<()> {
                 "run_dir": out.run_dir,
                 "checkpoint": out.last_checkpoint,
                 "steps": out.steps_done,
+                "steps_total": out.steps_total,
                 "last_loss": out.last_loss,
                 "interrupted": out.interrupted,
             })
         );
     } else {
         println!(
-            "{} at step {}: last loss {:.4}; checkpoint {}",
+            "{} at step {} of {}: last loss {:.4}; checkpoint {}",
             if out.interrupted {
                 "interrupted"
+            } else if out.steps_done < out.steps_total {
+                "paused"
             } else {
                 "done"
             },
             out.steps_done,
+            out.steps_total,
             out.last_loss,
             out.last_checkpoint.display()
         );
