@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The camera job: record scripted demonstrations with one camera in MuJoCo, train the fast vision
 # recipe (ResNet-18 from random init, joint state, no object pose) in segments, evaluate the
-# checkpoint after each segment, plot success against training wall-clock minutes, then evaluate
-# the final checkpoint on 50 seeded episodes (action queue, then temporal ensembling 0.01).
+# checkpoint after each segment but the last, plot success against training wall-clock minutes,
+# then evaluate the final checkpoint on 50 seeded episodes (action queue, then temporal
+# ensembling 0.01), which are the curve's last points.
 # Everything lands in out/vision-job/<task>/:
 #   demos/                 the recorded LeRobot v3.0 dataset
 #   train/                 metrics.jsonl, loss.png, checkpoints/
@@ -95,7 +96,7 @@ stamp "checking the dataset (recorded in $record_s s)"
 "$bin/act-data" validate "$ds"
 
 # 2. Training in segments (--until: the schedule spans all the steps, so the segments are the
-#    uninterrupted run), each followed by an evaluation on the curve.
+#    uninterrupted run), each but the last followed by an evaluation on the curve.
 seg=$(( (steps + segments - 1) / segments ))
 curve=$out/curve.jsonl
 touch "$curve"
@@ -120,7 +121,8 @@ for k in $(seq 1 "$segments"); do
         train_s=$(awk -v a="$train_s" -v b="$(secs "$t0" "$(now)")" 'BEGIN { printf "%.1f", a + b }')
         echo "$train_s" > "$out/train_seconds"
     fi
-    if ! grep -q "\"step\":$until," "$curve"; then
+    # The last segment's point is the final evaluations' (step 3).
+    if [ "$until" -lt "$steps" ] && ! grep -q "\"step\":$until," "$curve"; then
         stamp "evaluating step $until on $curve_episodes episodes"
         t0=$(now)
         pt=$out/curve/step-$until

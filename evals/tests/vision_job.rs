@@ -1,6 +1,6 @@
 //! scripts/vision-job.sh end to end at a tiny size: a few camera demonstrations from the real
-//! simulator, a few dozen training steps in two segments with an evaluation after each, the final
-//! evaluations, the curve and the report. Checks that every stage writes its files; success
+//! simulator, a few dozen training steps in two segments with an evaluation between them, the
+//! final evaluations, the curve and the report. Checks that every stage writes its files; success
 //! rates belong to the measured runs.
 
 use std::path::Path;
@@ -62,7 +62,6 @@ fn the_vision_job_runs_every_stage() {
         "demos/meta/info.json",
         "train/metrics.jsonl",
         "curve/step-10/eval.json",
-        "curve/step-20/eval.json",
         "eval/eval.json",
         "eval_ensemble/eval.json",
         "report/report.json",
@@ -74,10 +73,11 @@ fn the_vision_job_runs_every_stage() {
     ] {
         assert!(out.join(f).is_file(), "{f} missing");
     }
-    // Two segment evaluations and the two final ones, at the steps trained.
+    // The first segment's evaluation and the two final ones, at the steps trained.
     let points = act_eval::curve::read_points(&out.join("report/curve.jsonl")).unwrap();
     let steps: Vec<u64> = points.iter().map(|p| p.step).collect();
-    assert_eq!(steps, [10, 20, 20, 20]);
+    assert_eq!(steps, [10, 20, 20]);
+    assert!(!out.join("curve/step-20").exists());
     assert!(
         points
             .windows(2)
