@@ -144,13 +144,24 @@ ckpt=$train/checkpoints/last
 train_min=$(awk -v s="$train_s" 'BEGIN { printf "%.2f", s / 60 }')
 mkdir -p "$out/eval" "$out/eval_ensemble"
 t0=$(now)
-stamp "evaluating the final checkpoint: action queue, $final_episodes episodes"
+# Side by side: each rollout is mostly one simulator thread, so the two share the cores.
+stamp "evaluating the final checkpoint on $final_episodes episodes, action queue and temporal ensembling 0.01 side by side (logs: eval/log.txt, eval_ensemble/log.txt)"
 "$bin/act-eval" rollout --checkpoint "$ckpt" --task "$task" --episodes "$final_episodes" --seed 1000 \
-    --quality "$quality" --max-steps "$max_steps" --videos 3 --out "$out/eval" --json | tail -1 > "$out/eval/result.json"
-stamp "evaluating the final checkpoint: temporal ensembling 0.01"
+    --quality "$quality" --max-steps "$max_steps" --videos 3 --out "$out/eval" --json \
+    > "$out/eval/stdout.txt" 2> "$out/eval/log.txt" &
+queue=$!
 "$bin/act-eval" rollout --checkpoint "$ckpt" --task "$task" --episodes "$final_episodes" --seed 1000 \
     --quality "$quality" --max-steps "$max_steps" --ensemble 0.01 --videos 1 --out "$out/eval_ensemble" \
-    --json | tail -1 > "$out/eval_ensemble/result.json"
+    --json > "$out/eval_ensemble/stdout.txt" 2> "$out/eval_ensemble/log.txt" &
+ensemble=$!
+for p in "$queue:$out/eval" "$ensemble:$out/eval_ensemble"; do
+    if ! wait "${p%%:*}"; then
+        echo "vision-job: the evaluation in ${p#*:} failed; its log:" >&2
+        tail -20 "${p#*:}/log.txt" >&2
+        exit 1
+    fi
+    tail -1 "${p#*:}/stdout.txt" > "${p#*:}/result.json"
+done
 final_s=$(secs "$t0" "$(now)")
 q=$(rate "$out/eval/result.json")
 e=$(rate "$out/eval_ensemble/result.json")

@@ -106,20 +106,29 @@ pub fn plot_curve(
     c.configure_mesh()
         .x_desc("training wall-clock minutes")
         .y_desc("success (%)")
+        .x_label_formatter(&|v| act_data::plot::tick_label(*v))
+        .y_label_formatter(&|v| format!("{v:.0}"))
+        .x_max_light_lines(1)
+        .y_max_light_lines(1)
         .draw()
         .map_err(|e| err(&e))?;
-    let grey = RGBColor(120, 120, 120);
-    for &(rate, label) in published(task) {
+    // The published figures: dashed, a grey each (dark, then light), so two close ones part.
+    for (k, &(rate, label)) in published(task).iter().enumerate() {
+        let grey = if k == 0 {
+            RGBColor(70, 70, 70)
+        } else {
+            RGBColor(160, 160, 160)
+        };
         let y = rate * 100.0;
         c.draw_series(DashedLineSeries::new(
             [(0.0, y), (x_max, y)],
             8,
             5,
-            grey.stroke_width(1),
+            grey.stroke_width(2),
         ))
         .map_err(|e| err(&e))?
         .label(label)
-        .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], grey));
+        .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], grey.stroke_width(2)));
     }
     let mut labels: Vec<&str> = Vec::new();
     for p in points {
