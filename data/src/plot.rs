@@ -29,7 +29,8 @@ fn plot_err(path: &Path, e: impl std::fmt::Display) -> DataError {
     }
 }
 
-const PALETTE: [RGBColor; 6] = [
+/// The plots' series colours (matplotlib's first six), shared by every PNG act-rs writes.
+pub const PALETTE: [RGBColor; 6] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),

@@ -70,13 +70,6 @@ pub fn read_points(path: &Path) -> Result<Vec<CurvePoint>, EvalError> {
     Ok(points)
 }
 
-const COLORS: [RGBColor; 4] = [
-    RGBColor(31, 119, 180),
-    RGBColor(214, 39, 40),
-    RGBColor(44, 160, 44),
-    RGBColor(148, 103, 189),
-];
-
 /// Success (%) against training minutes, one line per label, the task's published figures as
 /// dashed grey lines.
 pub fn plot_curve(
@@ -137,7 +130,7 @@ pub fn plot_curve(
         }
     }
     for (k, label) in labels.iter().enumerate() {
-        let color = COLORS[k % COLORS.len()];
+        let color = act_data::plot::PALETTE[k % act_data::plot::PALETTE.len()];
         let mut series: Vec<(f64, f64)> = points
             .iter()
             .filter(|p| p.label == *label)
