@@ -101,7 +101,7 @@ seg=$(( (steps + segments - 1) / segments ))
 curve=$out/curve.jsonl
 touch "$curve"
 train_s=$(cat "$out/train_seconds" 2>/dev/null || echo 0)
-eval_s=0
+eval_s=$(cat "$out/curve_eval_seconds" 2>/dev/null || echo 0)
 for k in $(seq 1 "$segments"); do
     until=$(( k * seg < steps ? k * seg : steps ))
     done_steps=0
@@ -131,6 +131,7 @@ for k in $(seq 1 "$segments"); do
             --episodes "$curve_episodes" --seed 1000 --quality "$curve_quality" \
             --max-steps "$max_steps" --out "$pt" --json | tail -1 > "$pt/result.json"
         eval_s=$(awk -v a="$eval_s" -v b="$(secs "$t0" "$(now)")" 'BEGIN { printf "%.1f", a + b }')
+        echo "$eval_s" > "$out/curve_eval_seconds"
         printf '{"step":%d,"train_minutes":%s,"success_rate":%s,"episodes":%d,"seed":1000,"label":"%d episodes, action queue"}\n' \
             "$until" "$(awk -v s="$train_s" 'BEGIN { printf "%.2f", s / 60 }')" "$(rate "$pt/result.json")" \
             "$curve_episodes" "$curve_episodes" >> "$curve"
