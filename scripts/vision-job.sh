@@ -20,7 +20,8 @@
 #                                         configs/aloha_sim_vision_fast.toml or
 #                                         configs/aloha_sim_insertion_vision_fast.toml
 #   VISION_CONFIG, VISION_SIZE (HxW)      another recipe, the camera size it was made for (96x128)
-#   VISION_EPISODES (50), VISION_JOBS (2) demonstrations, simulator processes recording them
+#   VISION_EPISODES, VISION_JOBS (2)      demonstrations (50 for transfer_cube, 100 for
+#                                         insertion), simulator processes recording them
 #   VISION_STEPS, VISION_SEGMENTS (6)     training steps (the recipe's), segments evaluated along
 #   VISION_CURVE_EPISODES (20)            episodes per segment evaluation (seeds 1000-...)
 #   VISION_FINAL_EPISODES (50)            episodes of the final evaluations (seeds 1000-1049)
@@ -39,13 +40,13 @@ cd "$(dirname "$0")/.."
 start=$(date +%s)
 task=${VISION_TASK:-transfer_cube}
 case "$task" in
-    transfer_cube) recipe=configs/aloha_sim_vision_fast.toml ;;
-    insertion) recipe=configs/aloha_sim_insertion_vision_fast.toml ;;
+    transfer_cube) recipe=configs/aloha_sim_vision_fast.toml; default_episodes=50 ;;
+    insertion) recipe=configs/aloha_sim_insertion_vision_fast.toml; default_episodes=100 ;;
     *) echo "vision-job: VISION_TASK must be transfer_cube or insertion, not '$task'" >&2; exit 2 ;;
 esac
 cfg=${VISION_CONFIG:-$recipe}
 size=${VISION_SIZE:-96x128}
-episodes=${VISION_EPISODES:-50}
+episodes=${VISION_EPISODES:-$default_episodes}
 jobs=${VISION_JOBS:-2}
 steps=${VISION_STEPS:-$(sed -n 's/^steps = \([0-9]*\)/\1/p' "$cfg")}
 segments=${VISION_SEGMENTS:-6}
