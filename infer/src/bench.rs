@@ -6,6 +6,7 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
+use act_model::cpu::profile::{self, Profile};
 use serde::Serialize;
 
 use crate::InferError;
@@ -57,6 +58,11 @@ pub struct BenchReport {
     pub threads: usize,
     pub iters: usize,
     pub config: String,
+    /// The instruction set the CPU kernels ran (`ACT_RS_MAX_ISA` caps it).
+    pub isa: String,
+    /// With `--profile`: the mean chunk by op group (CPU only), from a second series of chunks.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub profile: Option<Profile>,
 }
 
 pub use act_model::runtime::peak_rss_mb;
@@ -95,12 +101,15 @@ pub fn observation_of(
     }
 }
 
+/// Times `iters` chunks and control ticks of `policy`; with `profile` (CPU only), then `iters`
+/// chunks more with the op-group timers on.
 pub fn run(
     policy: &mut Policy,
     iters: usize,
     device: String,
     threads: usize,
     config: String,
+    profile: bool,
 ) -> Result<BenchReport, InferError> {
     let obs = observation(policy);
     let t = Instant::now();
@@ -128,7 +137,15 @@ pub fn run(
     for _ in 0..iters * n_steps {
         queue.push(time(&mut || policy.select_action(&obs).map(|_| ()))?);
     }
+    // On a GPU the kernels timed here do not run: the caller refuses `profile` there.
+    let profile = if profile {
+        Some(profile_chunks(policy, &obs, iters)?)
+    } else {
+        None
+    };
     Ok(BenchReport {
+        profile,
+        isa: act_model::cpu::isa::isa().name().to_string(),
         chunk: Latency::from(chunk),
         select_ensemble: Latency::from(ens),
         select_queue: Latency::from(queue),
@@ -143,4 +160,69 @@ pub fn run(
         iters,
         config,
     })
+}
+
+/// The mean of `iters` chunks by op group, the timers on.
+fn profile_chunks(
+    policy: &mut Policy,
+    obs: &Observation,
+    iters: usize,
+) -> Result<Profile, InferError> {
+    let peak = profile::peak_gflops(
+        act_model::cpu::isa::isa(),
+        rayon::current_num_threads(),
+        300,
+    );
+    profile::set_enabled(true);
+    let before = profile::snapshot();
+    let t = Instant::now();
+    let result = (0..iters).try_for_each(|_| policy.predict_chunk(obs).map(|_| ()));
+    let ms = t.elapsed().as_secs_f64() * 1e3 / iters as f64;
+    profile::set_enabled(false);
+    result?;
+    let groups = profile::snapshot().since(&before).per(iters);
+    Ok(Profile::new(
+        &groups,
+        &profile::Snapshot::default(),
+        [ms, 0.0, 0.0],
+        peak,
+    ))
+}
+
+impl BenchReport {
+    /// The human-readable report.
+    pub fn summary(&self) -> String {
+        let mut s = format!(
+            "{}: {} threads, {}, {} iterations\nfirst call        {:8.1} ms\n",
+            self.config, self.threads, self.isa, self.iters, self.first_call_ms
+        );
+        for (n, l) in [
+            ("chunk", &self.chunk),
+            ("select (ensemble)", &self.select_ensemble),
+            ("select (queue)", &self.select_queue),
+        ] {
+            s += &format!(
+                "{n:<18}median {:8.2} ms  p90 {:8.2}  p99 {:8.2}  max {:8.2}  -> sustains {:7.1} Hz\n",
+                l.median_ms, l.p90_ms, l.p99_ms, l.max_ms, l.hz
+            );
+        }
+        s += &format!("peak RSS          {:8.0} MB\n", self.peak_rss_mb);
+        if let Some(a) = &self.adapter {
+            s += &format!(
+                "adapter           {} ({}, {}), fusion {}\n",
+                a.name,
+                a.backend,
+                a.driver,
+                if self.fusion == Some(true) {
+                    "on"
+                } else {
+                    "off"
+                }
+            );
+        }
+        if let Some(p) = &self.profile {
+            s += &p.table();
+        }
+        s
+    }
 }

@@ -15,6 +15,7 @@ use crate::cpu::attention::attention;
 use crate::cpu::dropout::{dropout, residual_dropout};
 use crate::cpu::layer_norm::layer_norm;
 use crate::cpu::linear::{linear, linear_relu};
+use crate::cpu::profile::{self, Group};
 use crate::cpu::streamed::CpuLinear;
 
 fn mha(c: &ActConfig, device: &Device) -> MultiHeadAttention {
@@ -60,10 +61,10 @@ fn attend(
 
 /// A linear through its packed form when there is one.
 fn project(packed: Option<&CpuLinear>, l: &Linear, x: Tensor<3>) -> Tensor<3> {
-    match packed {
+    profile::labelled(Group::AttentionProjection, || match packed {
         Some(p) => p.forward(l, x),
         None => linear(l, x),
-    }
+    })
 }
 
 /// [`attend`] from the query already projected.
@@ -137,6 +138,10 @@ impl FeedForward {
     }
 
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        profile::labelled(Group::FeedForward, || self.forward_unlabelled(x))
+    }
+
+    fn forward_unlabelled(&self, x: Tensor<3>) -> Tensor<3> {
         let h = match (&self.cpu, self.activation) {
             (Some([l1, _]), Activation::Gelu) => gelu(l1.forward(&self.linear1, x)),
             (None, Activation::Gelu) => gelu(linear(&self.linear1, x)),

@@ -7,6 +7,7 @@ measurements, one JSON line (fp32, eager, CPU).
 
 import argparse
 import json
+import os
 import resource
 import statistics
 import time
@@ -67,6 +68,9 @@ def main() -> None:
         "first_call_ms": first, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "device": "cpu (PyTorch eager fp32)", "threads": a.threads, "iters": a.iters,
         "config": a.preset, "torch": torch.__version__,
+        # The ATen kernels in use (ATEN_CPU_CAPABILITY caps them; ONEDNN_MAX_CPU_ISA caps oneDNN's).
+        "isa": torch.backends.cpu.get_cpu_capability(),
+        "onednn_max_isa": os.environ.get("ONEDNN_MAX_CPU_ISA", "native"),
     }))
 
 

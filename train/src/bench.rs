@@ -10,6 +10,8 @@ use burn::optim::GradientsParams;
 use burn::tensor::{Bool, Device, Distribution, Tensor};
 use serde::Serialize;
 
+use act_model::cpu::profile::{self, Profile, Snapshot};
+
 use crate::TrainError;
 use crate::optim::{AdamW, AdamWConfig, GroupLr, clip_coefficient, global_grad_norm};
 
@@ -32,6 +34,11 @@ pub struct TrainBench {
     pub optimizer_ms: f64,
     pub peak_rss_mb: f64,
     pub device: String,
+    /// The instruction set the CPU kernels ran (`ACT_RS_MAX_ISA` caps it).
+    pub isa: String,
+    /// With `--profile`: the mean step by op group (CPU only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub profile: Option<Profile>,
     /// On wgpu: the adapter (name, graphics API, driver) and whether kernels are fused.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub adapter: Option<act_model::runtime::Adapter>,
@@ -67,31 +74,52 @@ fn random_input(c: &ActConfig, cams: &[(String, [usize; 3])], b: usize, d: &Devi
     }
 }
 
-/// Times `steps` training steps (after one untimed first step) of `config` at `batch_size`.
-pub fn run(
-    config: &ActConfig,
-    cameras: &[(String, [usize; 3])],
-    name: &str,
-    batch_size: usize,
-    steps: usize,
-    device: &Device,
-) -> Result<TrainBench, TrainError> {
-    // As in training: the step's parallel ops start from a pool worker.
-    act_model::runtime::on_rayon_worker(|| {
-        run_on_worker(config, cameras, name, batch_size, steps, device)
-    })
+/// What to time: `steps` training steps (after one untimed first step) of `config` at
+/// `batch_size`.
+pub struct BenchSpec<'a> {
+    pub config: &'a ActConfig,
+    pub cameras: &'a [(String, [usize; 3])],
+    pub name: &'a str,
+    pub batch_size: usize,
+    pub steps: usize,
+    /// Also time the op groups ([`act_model::cpu::profile`]; CPU only).
+    pub profile: bool,
 }
 
-fn run_on_worker(
-    config: &ActConfig,
-    cameras: &[(String, [usize; 3])],
-    name: &str,
-    batch_size: usize,
-    steps: usize,
-    device: &Device,
-) -> Result<TrainBench, TrainError> {
+/// Times the steps of `spec` on `device`.
+pub fn run(spec: &BenchSpec, device: &Device) -> Result<TrainBench, TrainError> {
+    // As in training: the step's parallel ops start from a pool worker.
+    act_model::runtime::on_rayon_worker(|| run_on_worker(spec, device))
+}
+
+fn run_on_worker(spec: &BenchSpec, device: &Device) -> Result<TrainBench, TrainError> {
+    let &BenchSpec {
+        config,
+        cameras,
+        name,
+        batch_size,
+        steps,
+        profile: profiled,
+    } = spec;
     let ad = device.clone().autodiff();
     let on_cpu = device.clone().inner() == Device::flex();
+    if profiled && !on_cpu {
+        return Err(TrainError::Invalid(
+            "--profile times the CPU kernels: use --device cpu".into(),
+        ));
+    }
+    // Measured before the steps, while the cores are otherwise idle.
+    let peak = profiled
+        .then(|| {
+            profile::peak_gflops(
+                act_model::cpu::isa::isa(),
+                rayon::current_num_threads(),
+                300,
+            )
+        })
+        .flatten();
+    profile::set_enabled(profiled);
+    let mut groups = [Snapshot::default(); 2];
     let sync = || -> Result<(), TrainError> {
         if !on_cpu {
             ad.sync()
@@ -115,6 +143,7 @@ fn run_on_worker(
     for _ in 0..=steps {
         let input = random_input(config, cameras, batch_size, &ad);
         sync()?;
+        let snap0 = profile::snapshot();
         let t = Instant::now();
         let out = model.forward(&input, true, None)?;
         let (Some(target), Some(pad)) = (input.action.clone(), input.action_is_pad.clone()) else {
@@ -129,9 +158,16 @@ fn run_on_worker(
         );
         sync()?;
         let forward_end = t.elapsed();
+        let snap1 = profile::snapshot();
         let mut grads = GradientsParams::from_grads(loss.loss.backward(), &model);
         sync()?;
         let backward_end = t.elapsed();
+        let snap2 = profile::snapshot();
+        // The first step's (untimed) groups are left out, as its time is.
+        if !times.is_empty() {
+            groups[0] = groups[0].plus(&snap1.since(&snap0));
+            groups[1] = groups[1].plus(&snap2.since(&snap1));
+        }
         let norm = global_grad_norm(&model, &mut grads)?;
         model = optim.step(lr, model, grads, clip_coefficient(norm, 10.0));
         // The step is done when the weights are.
@@ -143,8 +179,17 @@ fn run_on_worker(
         phases[1].push(ms(backward_end - forward_end));
         phases[2].push(ms(end - backward_end));
     }
-    let [forward_ms, backward_ms, optimizer_ms] = phases.map(|mut v| {
+    profile::set_enabled(false);
+    for v in &mut phases {
         v.remove(0);
+    }
+    let profile = profiled.then(|| {
+        let means = phases
+            .each_ref()
+            .map(|v| v.iter().sum::<f64>() / v.len() as f64);
+        Profile::new(&groups[0].per(steps), &groups[1].per(steps), means, peak)
+    });
+    let [forward_ms, backward_ms, optimizer_ms] = phases.map(|mut v| {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     });
@@ -167,9 +212,50 @@ fn run_on_worker(
         optimizer_ms,
         peak_rss_mb: act_model::runtime::peak_rss_mb(),
         device: format!("{device:?}"),
+        isa: act_model::cpu::isa::isa().name().to_string(),
+        profile,
         adapter: (!on_cpu)
             .then(act_model::runtime::default_wgpu_adapter)
             .flatten(),
         fusion: (!on_cpu).then_some(act_model::runtime::FUSION),
     })
+}
+
+impl TrainBench {
+    /// The human-readable report: the step's times, the adapter on a GPU, the profile's table.
+    pub fn summary(&self) -> String {
+        let mut s = format!(
+            "{}: batch {}, {} threads, {}: training step median {:.0} ms (min {:.0}, p90 {:.0}; forward {:.0}, backward {:.0}, optimizer {:.0}), first {:.0} ms, {:.1} samples/s, peak RSS {:.0} MB\n",
+            self.config,
+            self.batch_size,
+            self.threads,
+            self.isa,
+            self.step_median_ms,
+            self.step_min_ms,
+            self.step_p90_ms,
+            self.forward_ms,
+            self.backward_ms,
+            self.optimizer_ms,
+            self.first_step_ms,
+            self.samples_per_s,
+            self.peak_rss_mb
+        );
+        if let Some(a) = &self.adapter {
+            s += &format!(
+                "  on {} ({}, {}), fusion {}\n",
+                a.name,
+                a.backend,
+                a.driver,
+                if self.fusion == Some(true) {
+                    "on"
+                } else {
+                    "off"
+                }
+            );
+        }
+        if let Some(p) = &self.profile {
+            s += &p.table();
+        }
+        s
+    }
 }

@@ -80,6 +80,11 @@ enum Command {
         /// recomputed every call (to measure what inference preparation buys).
         #[arg(long)]
         no_prepare: bool,
+        /// Also time the CPU kernels by op group (convolutions, the transformer's products,
+        /// softmax, layer norm, burn's own ops) against the measured fp32 peak, over --iters
+        /// more chunks. `ACT_RS_MAX_ISA=avx2` runs the kernels as on an AVX2-only CPU.
+        #[arg(long)]
+        profile: bool,
     },
     /// Serve the policy over openpi's websocket protocol (msgpack observations keyed by LeRobot's
     /// feature names in, `actions` out), for robot stacks in any language; the `openpi-client`
@@ -198,7 +203,12 @@ fn preset(
     (c, cams, name.to_string())
 }
 
+/// The system allocator, timed while `bench --profile` runs.
+#[global_allocator]
+static ALLOC: act_model::cpu::profile::TimedAlloc = act_model::cpu::profile::TimedAlloc;
+
 fn main() -> Result<()> {
+    act_model::cpu::isa::check_env().map_err(anyhow::Error::msg)?;
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
@@ -253,7 +263,11 @@ fn main() -> Result<()> {
             iters,
             json,
             no_prepare,
+            profile,
         } => {
+            if profile && matches!(d, DeviceArg::Wgpu) {
+                anyhow::bail!("--profile times the CPU kernels: use --device cpu");
+            }
             let threads = set_threads(threads)?;
             let dev = device(d)?;
             let (mut policy, name) = match (checkpoint, config) {
@@ -285,35 +299,12 @@ fn main() -> Result<()> {
                 },
                 threads,
                 name,
+                profile,
             )?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
-                println!(
-                    "{}: {} threads, {} iterations",
-                    r.config, r.threads, r.iters
-                );
-                println!("first call        {:8.1} ms", r.first_call_ms);
-                for (n, l) in [
-                    ("chunk", &r.chunk),
-                    ("select (ensemble)", &r.select_ensemble),
-                    ("select (queue)", &r.select_queue),
-                ] {
-                    println!(
-                        "{n:<18}median {:8.2} ms  p90 {:8.2}  p99 {:8.2}  max {:8.2}  -> sustains {:7.1} Hz",
-                        l.median_ms, l.p90_ms, l.p99_ms, l.max_ms, l.hz
-                    );
-                }
-                println!("peak RSS          {:8.0} MB", r.peak_rss_mb);
-                if let Some(a) = &r.adapter {
-                    println!(
-                        "adapter           {} ({}, {}), fusion {}",
-                        a.name,
-                        a.backend,
-                        a.driver,
-                        if r.fusion == Some(true) { "on" } else { "off" }
-                    );
-                }
+                print!("{}", r.summary());
             }
         }
         Command::Serve {

@@ -29,6 +29,7 @@ use rayon::prelude::*;
 use super::base::{SharedOut, f32s, tensor};
 use super::dropout::{Mask, draw_seed};
 use super::gemm::gemm_into;
+use super::profile::{self, Group, PartClock};
 
 /// burn's `MultiHeadAttention` core from the projected `q` (`[B, S1, D]`), `k` and `v`
 /// (`[B, S2, D]`), fused on the Flex device (f32, plain softmax; at inference too, untracked);
@@ -130,6 +131,11 @@ impl Dims {
     }
 
     /// Offset of head `h`'s first element of batch `b` in a `[B, S, D]` tensor.
+    /// The FLOPs of `products` `S1 x S2 x d_k` products per head (2 forward, 4 backward).
+    fn flop(&self, products: usize) -> u64 {
+        (2 * products * self.b * self.s1 * self.s2 * self.d) as u64
+    }
+
     fn head(&self, s: usize, b: usize, h: usize) -> usize {
         b * s * self.d + h * self.dk
     }
@@ -144,6 +150,8 @@ impl TrainAttention for Flex {
         heads: Heads,
     ) -> (FlexTensor, FlexTensor) {
         let n = Dims::new(&q, &k, heads.n_heads);
+        let mut span = profile::span(Group::Attention, n.flop(2));
+        let clock = PartClock::default();
         let (qs, ks, vs, pad) = (f32s(&q), f32s(&k), f32s(&v), f32s(&pad));
         let scale = (n.dk as f32).sqrt();
         let mask = Mask::new(heads.prob, heads.seed);
@@ -160,6 +168,7 @@ impl TrainAttention for Flex {
             .enumerate()
             .for_each_init(Vec::new, |dropped, (task, p)| {
                 let (b, h) = (task / n.h, task % n.h);
+                let task_start = profile::thread_clock();
                 let out = &out;
                 // Scores: q_bh · k_bhᵀ (k_bhᵀ element (j, t) at t·D + j), into the task's map.
                 // SAFETY: p is the task's S1 x S2 map; without read_dst the gemm writes every
@@ -176,9 +185,11 @@ impl TrainAttention for Flex {
                     &mut *(p as *mut [std::mem::MaybeUninit<f32>] as *mut [f32])
                 };
                 let pad = &pad[b * n.s2..][..n.s2];
+                let part_start = profile::thread_clock();
                 for row in p.chunks_exact_mut(n.s2) {
                     softmax_row(row, scale, pad, heads.min_float as f32);
                 }
+                clock.part(part_start);
                 // The dropout of the weights, then the context: p_dropped · v_bh.
                 let weights: &[f32] = if heads.prob > 0.0 {
                     dropped.resize(map, 0.0);
@@ -202,7 +213,11 @@ impl TrainAttention for Flex {
                         false,
                     );
                 }
+                clock.task(task_start);
             });
+        if let Some(span) = &mut span {
+            span.split_off(Group::Softmax, clock.fraction());
+        }
         // SAFETY: the tasks' blocks together are all of `[B, S1, D]` and of the weights, each
         // written by a gemm that reads nothing.
         unsafe {
@@ -225,6 +240,8 @@ impl TrainAttention for Flex {
         heads: Heads,
     ) -> (FlexTensor, FlexTensor, FlexTensor) {
         let n = Dims::new(&q, &k, heads.n_heads);
+        let mut span = profile::span(Group::Attention, n.flop(4));
+        let clock = PartClock::default();
         let (qs, ks, vs, pad) = (f32s(&q), f32s(&k), f32s(&v), f32s(&pad));
         let (ps, dy) = (f32s(&weights), f32s(&grad));
         let scale = (n.dk as f32).sqrt();
@@ -241,6 +258,7 @@ impl TrainAttention for Flex {
             || (vec![0f32; map], vec![0f32; map], vec![0f32; map]),
             |(m, pm, ds), task| {
                 let (b, h) = (task / n.h, task % n.h);
+                let task_start = profile::thread_clock();
                 let [oq, ok, ov] = &outs;
                 let p = &ps[task * map..][..map];
                 let (at1, at2) = (n.head(n.s1, b, h), n.head(n.s2, b, h));
@@ -282,6 +300,7 @@ impl TrainAttention for Flex {
                 // Back through the dropout and the softmax, the mask fill and the scale:
                 // ds = p ∘ (g - Σ g ∘ p) / √d_k with g = ds ∘ mask, 0 at padded keys.
                 let pad = &pad[b * n.s2..][..n.s2];
+                let part_start = profile::thread_clock();
                 for ((dsr, pr), mr) in ds
                     .chunks_exact_mut(n.s2)
                     .zip(p.chunks_exact(n.s2))
@@ -300,6 +319,7 @@ impl TrainAttention for Flex {
                         };
                     }
                 }
+                clock.part(part_start);
                 // dq_bh = ds · k_bh, dk_bh = dsᵀ · q_bh.
                 // SAFETY: as for dv, this task's block of each.
                 unsafe {
@@ -320,8 +340,12 @@ impl TrainAttention for Flex {
                         false,
                     );
                 }
+                clock.task(task_start);
             },
         );
+        if let Some(span) = &mut span {
+            span.split_off(Group::Softmax, clock.fraction());
+        }
         // SAFETY: task (b, h) wrote rows 0..S of columns h·d_k.. (d_k of them) of batch b of
         // each gradient, reading none: together every element of each.
         unsafe {

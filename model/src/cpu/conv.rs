@@ -60,6 +60,7 @@ use rayon::prelude::*;
 
 use super::base::{SharedOut, f32s, in_place, tensor};
 use super::gemm::{Parallelism, gemm_call, gemm_slice};
+use super::profile::{self, Group};
 use super::winograd::{self, WINOGRAD_MIN_PIXELS, winograd_tile};
 
 /// At most this many floats of im2col matrix per gemm group (64 MB); a group has at least one
@@ -363,6 +364,7 @@ fn bn_backward(grad: FlexTensor, output: Option<&FlexTensor>, scale: &[f32]) -> 
 impl TrainConv for Flex {
     fn act_conv2d(x: FlexTensor, weight: FlexTensor, stride: usize, padding: usize) -> FlexTensor {
         let g = Geometry::new(&x, &weight, stride, padding);
+        let _span = profile::span(Group::Convolution, g.flop());
         tensor(
             conv_forward(&g, &x, &weight),
             [g.batch, g.cout, g.out_h, g.out_w],
@@ -376,6 +378,8 @@ impl TrainConv for Flex {
         stride: usize,
         padding: usize,
     ) -> FlexTensor {
+        let flop = Geometry::new(&x, &weight, stride, padding).flop();
+        let _span = profile::span(Group::Convolution, flop);
         conv_bn_forward(&x, &weight, None, &epilogue, stride, padding)
     }
 
@@ -387,14 +391,18 @@ impl TrainConv for Flex {
         stride: usize,
         padding: usize,
     ) -> FlexTensor {
+        let flop = Geometry::new(&x, &weight, stride, padding).flop();
+        let _span = profile::span(Group::Convolution, flop);
         conv_bn_forward(&x, &weight, Some(&residual), &epilogue, stride, padding)
     }
 
     fn act_bn_backward(grad: FlexTensor, scale: Vec<f32>) -> FlexTensor {
+        let _span = profile::span(Group::Convolution, 0);
         bn_backward(grad, None, &scale)
     }
 
     fn act_relu_bn_backward(grad: FlexTensor, output: FlexTensor, scale: Vec<f32>) -> FlexTensor {
+        let _span = profile::span(Group::Convolution, 0);
         bn_backward(grad, Some(&output), &scale)
     }
 
@@ -406,6 +414,7 @@ impl TrainConv for Flex {
         padding: usize,
     ) -> FlexTensor {
         let g = Geometry::new(&x, &weight, stride, padding);
+        let _span = profile::span(Group::Convolution, g.flop());
         let (w, dy) = (f32s(&weight), f32s(&grad));
         if g.winograd() {
             // A 3x3 stride-1 pad-1 convolution's input gradient is the same convolution of the
@@ -440,6 +449,7 @@ impl TrainConv for Flex {
         padding: usize,
     ) -> FlexTensor {
         let g = Geometry::new(&x, &weight, stride, padding);
+        let _span = profile::span(Group::Convolution, g.flop());
         let (x, dy) = (f32s(&x), f32s(&grad));
         // With few output channels (64 or 128: the stem, layer1, layer2) the gemm computes the
         // transpose, dW^T[K, Cout] = col · dY^T, its pixel axis split across the threads
@@ -927,6 +937,11 @@ impl Geometry {
 
     fn k(&self) -> usize {
         self.cin * self.kernel * self.kernel
+    }
+
+    /// The direct convolution's FLOPs (torch's FlopCounter's count, also under Winograd).
+    fn flop(&self) -> u64 {
+        2 * (self.batch * self.cout * self.pixels() * self.k()) as u64
     }
 
     fn pixels(&self) -> usize {

@@ -31,6 +31,9 @@ use burn::tensor::{DType, Device, Distribution, Int, Tensor};
 use rayon::prelude::*;
 
 use super::base::{f32s, in_place};
+#[cfg(target_arch = "x86_64")]
+use super::isa::{Isa, isa};
+use super::profile::{self, Group};
 
 /// Elements per parallel task: large enough that a task outweighs its scheduling. Even, so that
 /// a task's elements pair up as the hash's do.
@@ -165,8 +168,8 @@ impl Mask {
             fn avx512(mask: &Mask, start: usize, out: &mut [f32]) {
                 mask.fill_scalar(start, out)
             }
-            if std::arch::is_x86_feature_detected!("avx512dq") {
-                // SAFETY: the CPU has the features avx512 is compiled for.
+            if isa() == Isa::Avx512 {
+                // SAFETY: the CPU has the features avx512 is compiled for (`isa` detects DQ).
                 return unsafe { avx512(self, start, out) };
             }
         }
@@ -241,11 +244,13 @@ pub trait TrainDropout: Backend {
 
 impl TrainDropout for Flex {
     fn act_dropout(x: FlexTensor, prob: f64, seed: u64) -> FlexTensor {
+        let _span = profile::span(Group::Dropout, 0);
         let mask = Mask::new(prob, seed);
         in_place(x, |v| mask.apply(v, |v, m| *v *= m))
     }
 
     fn act_residual_dropout(skip: FlexTensor, x: FlexTensor, prob: f64, seed: u64) -> FlexTensor {
+        let _span = profile::span(Group::Dropout, 0);
         let mask = Mask::new(prob, seed);
         let xs = f32s(&x);
         in_place(skip, |s| {
@@ -259,6 +264,7 @@ impl TrainDropout for Flex {
     }
 
     fn act_dropout_grad(grad: FlexTensor, prob: f64, seed: u64) -> FlexTensor {
+        let _span = profile::span(Group::Dropout, 0);
         Self::act_dropout(grad, prob, seed)
     }
 }

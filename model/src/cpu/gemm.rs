@@ -9,6 +9,7 @@
 use rayon::prelude::*;
 
 use super::base::SharedOut;
+use super::isa::{Isa, isa};
 
 pub(crate) use ::gemm::Parallelism;
 
@@ -96,29 +97,196 @@ pub(crate) unsafe fn gemm_call(
     rhs: (*const f32, usize, usize),
     parallelism: gemm::Parallelism,
 ) {
-    // SAFETY: as the caller promises.
+    let args = (
+        m,
+        n,
+        k,
+        dst,
+        dst_rs as isize,
+        read_dst,
+        lhs.0.as_ptr(),
+        lhs.1 as isize,
+        lhs.2 as isize,
+        rhs.0,
+        rhs.1 as isize,
+        rhs.2 as isize,
+        parallelism,
+    );
+    // SAFETY: as the caller promises; each kernel runs only where `isa` (at most what the CPU
+    // has) allows it.
     unsafe {
-        ::gemm::gemm(
+        match isa() {
+            // The gemm crate's own choice: its AVX-512 kernels on this CPU.
+            Isa::Avx512 => call(::gemm::gemm::<f32>, args),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => call(avx2_gemm, args),
+            _ => call(portable_gemm, args),
+        }
+    }
+}
+
+type GemmArgs = (
+    usize,
+    usize,
+    usize,
+    *mut f32,
+    isize,
+    bool,
+    *const f32,
+    isize,
+    isize,
+    *const f32,
+    isize,
+    isize,
+    Parallelism,
+);
+
+type GemmFn = unsafe fn(
+    usize,
+    usize,
+    usize,
+    *mut f32,
+    isize,
+    isize,
+    bool,
+    *const f32,
+    isize,
+    isize,
+    *const f32,
+    isize,
+    isize,
+    f32,
+    f32,
+    bool,
+    bool,
+    bool,
+    Parallelism,
+);
+
+/// `dst (+)= lhs · rhs` through `f`, row-major dst (column stride 1).
+unsafe fn call(f: GemmFn, (m, n, k, dst, rs, read, l, lcs, lrs, r, rcs, rrs, par): GemmArgs) {
+    // SAFETY: as the caller of gemm_call promises.
+    unsafe {
+        f(
+            m, n, k, dst, 1, rs, read, l, lcs, lrs, r, rcs, rrs, 1.0, 1.0, false, false, false, par,
+        )
+    }
+}
+
+/// The gemm crate's AVX2 + FMA kernels (8 lanes, 16x6 register tiles: 12 accumulators in 16
+/// registers), which its own dispatch passes over on an AVX-512 CPU.
+#[cfg(target_arch = "x86_64")]
+unsafe fn avx2_gemm(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    dst_cs: isize,
+    dst_rs: isize,
+    read_dst: bool,
+    lhs: *const f32,
+    lhs_cs: isize,
+    lhs_rs: isize,
+    rhs: *const f32,
+    rhs_cs: isize,
+    rhs_rs: isize,
+    alpha: f32,
+    beta: f32,
+    _conj_dst: bool,
+    _conj_lhs: bool,
+    _conj_rhs: bool,
+    parallelism: Parallelism,
+) {
+    use gemm_f32::microkernel::fma::f32::{H_M, H_N, H_UKR, MR_DIV_N, NR, UKR};
+    const N: usize = 8;
+    let Some(simd) =
+        <gemm_common::simd::V3 as gemm_common::simd::MixedSimd<f32, f32, f32, f32>>::try_new()
+    else {
+        unreachable!("isa() reports AVX2 and FMA only where the CPU has them")
+    };
+    // SAFETY: as the caller promises; the CPU has AVX2 and FMA (`simd` exists).
+    unsafe {
+        gemm_common::gemm::gemm_basic_generic::<_, f32, N, { MR_DIV_N * N }, NR, MR_DIV_N, H_M, H_N>(
+            simd,
             m,
             n,
             k,
             dst,
-            1,
-            dst_rs as isize,
+            dst_cs,
+            dst_rs,
             read_dst,
-            lhs.0.as_ptr(),
-            lhs.1 as isize,
-            lhs.2 as isize,
-            rhs.0,
-            rhs.1 as isize,
-            rhs.2 as isize,
-            1.0,
-            1.0,
+            lhs,
+            lhs_cs,
+            lhs_rs,
+            rhs,
+            rhs_cs,
+            rhs_rs,
+            alpha,
+            beta,
             false,
             false,
+            false,
+            |a, b, c| a * b + c,
+            &UKR,
+            &H_UKR,
             false,
             parallelism,
-        );
+        )
+    }
+}
+
+/// The gemm crate's portable kernel (what it runs on a CPU without AVX2).
+unsafe fn portable_gemm(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    dst_cs: isize,
+    dst_rs: isize,
+    read_dst: bool,
+    lhs: *const f32,
+    lhs_cs: isize,
+    lhs_rs: isize,
+    rhs: *const f32,
+    rhs_cs: isize,
+    rhs_rs: isize,
+    alpha: f32,
+    beta: f32,
+    _conj_dst: bool,
+    _conj_lhs: bool,
+    _conj_rhs: bool,
+    parallelism: Parallelism,
+) {
+    use gemm_f32::microkernel::scalar::f32::{H_M, H_N, H_UKR, MR_DIV_N, NR, UKR};
+    const N: usize = 1;
+    // SAFETY: as the caller promises; the portable kernel needs no CPU feature.
+    unsafe {
+        gemm_common::gemm::gemm_basic_generic::<_, f32, N, { MR_DIV_N * N }, NR, MR_DIV_N, H_M, H_N>(
+            gemm_common::simd::Scalar,
+            m,
+            n,
+            k,
+            dst,
+            dst_cs,
+            dst_rs,
+            read_dst,
+            lhs,
+            lhs_cs,
+            lhs_rs,
+            rhs,
+            rhs_cs,
+            rhs_rs,
+            alpha,
+            beta,
+            false,
+            false,
+            false,
+            |a, b, c| a * b + c,
+            &UKR,
+            &H_UKR,
+            false,
+            parallelism,
+        )
     }
 }
 

@@ -24,6 +24,7 @@ use burn::tensor::{DType, Device, Tensor};
 use rayon::prelude::*;
 
 use super::base::{f32s, tensor};
+use super::profile::{self, Group};
 
 /// The epsilon of every layer norm ACT builds: `LayerNormConfig`'s default, as torch's
 /// `nn.LayerNorm`'s (burn keeps a module's own epsilon private).
@@ -86,6 +87,7 @@ impl TrainLayerNorm for Flex {
         beta: FlexTensor,
         epsilon: f64,
     ) -> FlexTensor {
+        let _span = profile::span(Group::LayerNorm, 0);
         let shape = x.shape();
         let (x, gamma, beta) = (f32s(&x), f32s(&gamma), f32s(&beta));
         let d = gamma.len();
@@ -109,6 +111,7 @@ impl TrainLayerNorm for Flex {
         grad: FlexTensor,
         epsilon: f64,
     ) -> (FlexTensor, FlexTensor, FlexTensor) {
+        let _span = profile::span(Group::LayerNorm, 0);
         let shape = x.shape();
         let (x, gamma, dy) = (f32s(&x), f32s(&gamma), f32s(&grad));
         let d = gamma.len();

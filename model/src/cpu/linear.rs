@@ -30,6 +30,7 @@ use rayon::prelude::*;
 
 use super::base::{f32s, in_place, tensor};
 use super::gemm::gemm_into;
+use super::profile::{self, Group};
 
 /// Rows per parallel task of the elementwise passes.
 const ROW_BLOCK: usize = 64;
@@ -146,6 +147,7 @@ impl TrainLinear for Flex {
         let d_out = b.len();
         let d_in = w.len() / d_out.max(1);
         let rows = xs.len() / d_in.max(1);
+        let _span = profile::span(profile::linear_group(), 2 * (rows * d_in * d_out) as u64);
         let len = rows * d_out;
         let mut y = Vec::with_capacity(len);
         y.spare_capacity_mut()[..len]
@@ -227,9 +229,9 @@ impl TrainLinear for Flex {
     }
 }
 
-/// The linear layer's backward step.
+/// The linear layer's backward step, and the profile group its forward ran in.
 #[derive(Debug)]
-struct LinearBackward;
+struct LinearBackward(Group);
 
 impl<B: Backend + TrainLinear> Backward<B, 3> for LinearBackward {
     /// `x`, `weight`, and the output when ReLU follows.
@@ -247,11 +249,14 @@ impl<B: Backend + TrainLinear> Backward<B, 3> for LinearBackward {
     ) {
         let grad = grads.consume::<B>(&ops.node);
         let (x, weight, y) = ops.state;
+        let [px, pw, pb] = ops.parents;
+        let product = 2 * (grad.shape().num_elements() * weight.shape()[0]) as u64;
+        let products = u64::from(px.is_some()) + u64::from(pw.is_some() || pb.is_some());
+        let _span = profile::span(self.0, product * products);
         let grad = match y {
             Some(y) => B::act_relu_grad(grad, y),
             None => grad,
         };
-        let [px, pw, pb] = ops.parents;
         if let Some(node) = px {
             grads.register::<B>(node.id, B::act_linear_input_grad(weight, grad.clone()));
         }
@@ -273,7 +278,7 @@ impl<B: Backend + TrainLinear, C: CheckpointStrategy> TrainLinear for Autodiff<B
         bias: FloatTensor<Self>,
         relu: bool,
     ) -> FloatTensor<Self> {
-        match LinearBackward
+        match LinearBackward(profile::linear_group())
             .prepare::<C>([x.node(), weight.node(), bias.node()])
             .compute_bound()
             .stateful()

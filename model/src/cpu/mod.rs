@@ -2,6 +2,8 @@
 //! inference and for training. The network modules call into here; nothing here imports them.
 //! docs/cpu-kernels.md gives the design and what each kernel bought, with its measurement.
 //!
+//! - [`isa`]: the instruction set the kernels dispatch to (`ACT_RS_MAX_ISA` caps it).
+//! - [`profile`]: op-group timers for the benches' `--profile`.
 //! - [`base`]: what every kernel shares (a Flex tensor's values, in-place updates, the pointer
 //!   parallel tasks write through); [`gemm`]: the one wrapper of the gemm crate.
 //! - Inference: [`trunk`], ResNet-18 to layer4 and the input projection on NHWC maps from plain
@@ -18,8 +20,10 @@ pub mod base;
 pub mod conv;
 pub mod dropout;
 pub mod gemm;
+pub mod isa;
 pub mod layer_norm;
 pub mod linear;
+pub mod profile;
 pub mod streamed;
 pub mod trunk;
 pub mod winograd;

@@ -12,6 +12,9 @@ use burn::nn::Linear;
 use burn::tensor::{Tensor, TensorData};
 use rayon::prelude::*;
 
+#[cfg(target_arch = "x86_64")]
+use super::isa::{Isa, isa};
+use super::profile;
 use crate::ModelError;
 
 /// Up to this many rows, stream through the weights; above, a gemm.
@@ -134,6 +137,8 @@ impl CpuLinear {
             return super::linear::linear(linear, x);
         }
         let [b, s, _] = x.dims();
+        let flop = 2 * (b * s * self.weight.d_in * self.weight.d_out) as u64;
+        let _span = profile::span(profile::linear_group(), flop);
         let Ok(data) = x.clone().into_data().convert::<f32>().try_into_vec::<f32>() else {
             return super::linear::linear(linear, x);
         };
@@ -234,12 +239,10 @@ fn tile_fn(rows: usize) -> TileFn {
     }
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            return for_rows!(tile_avx512: 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15);
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            return for_rows!(tile_avx2: 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15);
+        match isa() {
+            Isa::Avx512 => return for_rows!(tile_avx512: 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15),
+            Isa::Avx2 => return for_rows!(tile_avx2: 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15),
+            Isa::Sse | Isa::Generic => {}
         }
     }
     for_rows!(tile_generic: 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15)

@@ -18,6 +18,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rayon::prelude::*;
 
 use super::gemm::{Parallelism, gemm_call};
+use super::profile::{self, Group};
 use super::streamed::{Panels, STREAM_MAX_ROWS};
 use super::winograd::{self, WINOGRAD_MIN_PIXELS, winograd_tile};
 use crate::ModelError;
@@ -140,12 +141,19 @@ impl PackedConv {
         })
     }
 
+    /// The direct convolution's FLOPs on `x` (as torch's FlopCounter counts them).
+    fn flop(&self, x: &FeatureMap) -> u64 {
+        let outputs = x.n * self.out_size(x.h) * self.out_size(x.w) * self.cout;
+        2 * (outputs * self.cin * self.k * self.k) as u64
+    }
+
     fn out_size(&self, size: usize) -> usize {
         (size + 2 * self.pad - self.k) / self.stride + 1
     }
 
     /// `relu?(conv(x) + bias + residual?)`; `residual` has the output's shape.
     fn forward(&self, x: &FeatureMap, residual: Option<&FeatureMap>, relu: bool) -> FeatureMap {
+        let _span = profile::span(Group::Convolution, self.flop(x));
         match &self.winograd {
             Some(u) if x.h * x.w >= WINOGRAD_MIN_PIXELS => {
                 self.forward_winograd(u, x, residual, relu)
@@ -192,6 +200,7 @@ impl PackedConv {
     /// in cache: the convolution's output (19.6 MB at 480x640) is never written out whole. The
     /// bands overlap by one convolution row, computed twice.
     fn forward_max_pooled(&self, x: &FeatureMap) -> FeatureMap {
+        let _span = profile::span(Group::Convolution, self.flop(x));
         let (oh, ow, n) = (self.out_size(x.h), self.out_size(x.w), self.cout);
         let (ph, pw) = (oh.div_ceil(2), ow.div_ceil(2));
         let kdim = self.k * self.k * self.cin;

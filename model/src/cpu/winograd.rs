@@ -17,6 +17,8 @@ use rayon::prelude::*;
 
 use super::base::SharedOut;
 use super::gemm::gemm_into;
+#[cfg(target_arch = "x86_64")]
+use super::isa::{Isa, isa};
 
 /// Channels per step of the transforms: fixed-size arrays the compiler vectorizes. Both
 /// channel counts must be multiples of it ([`supports`]).
@@ -152,14 +154,12 @@ fn wide<R>(f: impl FnOnce() -> R) -> R {
         fn avx2<R>(f: impl FnOnce() -> R) -> R {
             f()
         }
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has AVX-512F.
-            return unsafe { avx512(f) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the CPU has AVX2 and FMA.
-            return unsafe { avx2(f) };
+        match isa() {
+            // SAFETY: `isa` is at most what the CPU has: AVX-512F here.
+            Isa::Avx512 => return unsafe { avx512(f) },
+            // SAFETY: as above, AVX2 and FMA.
+            Isa::Avx2 => return unsafe { avx2(f) },
+            Isa::Sse | Isa::Generic => {}
         }
     }
     f()

@@ -93,6 +93,11 @@ enum Command {
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
+        /// Also time the CPU kernels by op group (convolutions, the transformer's products,
+        /// softmax, layer norm, dropout, burn's own ops, the optimizer) against the measured
+        /// fp32 peak. `ACT_RS_MAX_ISA=avx2` runs the kernels as on an AVX2-only CPU.
+        #[arg(long)]
+        profile: bool,
     },
 }
 
@@ -101,8 +106,13 @@ enum Format {
     Lerobot,
 }
 
+/// The system allocator, timed while `bench --profile` runs.
+#[global_allocator]
+static ALLOC: act_model::cpu::profile::TimedAlloc = act_model::cpu::profile::TimedAlloc;
+
 fn main() -> Result<()> {
     act_train::keep_freed_memory();
+    act_model::cpu::isa::check_env().map_err(anyhow::Error::msg)?;
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
@@ -128,6 +138,7 @@ fn main() -> Result<()> {
             threads,
             device,
             json,
+            profile,
         }) => {
             if let Some(n) = threads {
                 rayon::ThreadPoolBuilder::new()
@@ -140,40 +151,20 @@ fn main() -> Result<()> {
                 bail!("--steps and --batch-size must be at least 1");
             }
             let r = act_train::bench::run(
-                &c,
-                &cams,
-                name,
-                batch_size,
-                steps,
+                &act_train::bench::BenchSpec {
+                    config: &c,
+                    cameras: &cams,
+                    name,
+                    batch_size,
+                    steps,
+                    profile,
+                },
                 &act_model::runtime::device(&device)?,
             )?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
-                println!(
-                    "{}: batch {}, {} threads: training step median {:.0} ms (min {:.0}, p90 {:.0}; forward {:.0}, backward {:.0}, optimizer {:.0}), first {:.0} ms, {:.1} samples/s, peak RSS {:.0} MB",
-                    r.config,
-                    r.batch_size,
-                    r.threads,
-                    r.step_median_ms,
-                    r.step_min_ms,
-                    r.step_p90_ms,
-                    r.forward_ms,
-                    r.backward_ms,
-                    r.optimizer_ms,
-                    r.first_step_ms,
-                    r.samples_per_s,
-                    r.peak_rss_mb
-                );
-                if let Some(a) = &r.adapter {
-                    println!(
-                        "  on {} ({}, {}), fusion {}",
-                        a.name,
-                        a.backend,
-                        a.driver,
-                        if r.fusion == Some(true) { "on" } else { "off" }
-                    );
-                }
+                print!("{}", r.summary());
             }
             Ok(())
         }
