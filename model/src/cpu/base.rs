@@ -34,6 +34,13 @@ pub(crate) fn in_place(mut t: FlexTensor, apply: impl FnOnce(&mut [f32])) -> Fle
     FlexTensor::from_data(TensorData::new(v, t.shape()))
 }
 
+/// Whether [`in_place`] would change `t` in its own buffer (no other tensor holds it).
+pub(crate) fn owns_buffer(t: &mut FlexTensor) -> bool {
+    t.layout().contiguous_offsets().is_some()
+        && t.dtype() == DType::F32
+        && t.try_storage_mut::<f32>().is_some()
+}
+
 /// A Flex tensor of `values` in `shape`.
 pub(crate) fn tensor(values: Vec<f32>, shape: impl Into<Shape>) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(values, shape))

@@ -25,12 +25,12 @@ use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{Autodiff, Backend, Flex, backend_extension};
+use burn::backend::{Autodiff, Backend, Flex, TensorMetadata, backend_extension};
 use burn::nn::Dropout;
 use burn::tensor::{DType, Device, Distribution, Int, Tensor};
 use rayon::prelude::*;
 
-use super::base::{f32s, in_place};
+use super::base::{f32s, in_place, owns_buffer, tensor};
 #[cfg(target_arch = "x86_64")]
 use super::isa::{Isa, isa};
 use super::profile::{self, Group};
@@ -243,10 +243,28 @@ pub trait TrainDropout: Backend {
 }
 
 impl TrainDropout for Flex {
-    fn act_dropout(x: FlexTensor, prob: f64, seed: u64) -> FlexTensor {
+    fn act_dropout(mut x: FlexTensor, prob: f64, seed: u64) -> FlexTensor {
         let _span = profile::span(Group::Dropout, 0);
         let mask = Mask::new(prob, seed);
-        in_place(x, |v| mask.apply(v, |v, m| *v *= m))
+        if owns_buffer(&mut x) {
+            return in_place(x, |v| mask.apply(v, |v, m| *v *= m));
+        }
+        // x is held elsewhere (the feed-forward's ReLU output, kept for its backward): the
+        // product goes straight into a new buffer in parallel, not through a serial copy of x.
+        let xs = f32s(&x);
+        let mut out = Vec::with_capacity(xs.len());
+        out.spare_capacity_mut()[..xs.len()]
+            .par_chunks_mut(CHUNK)
+            .zip(xs.par_chunks(CHUNK))
+            .enumerate()
+            .for_each(|(c, (o, x))| {
+                mask.for_each(c * CHUNK, o.len(), |j, m| {
+                    o[j].write(x[j] * m);
+                });
+            });
+        // SAFETY: the chunks cover all `xs.len()` elements, each written once.
+        unsafe { out.set_len(xs.len()) };
+        tensor(out, x.shape())
     }
 
     fn act_residual_dropout(skip: FlexTensor, x: FlexTensor, prob: f64, seed: u64) -> FlexTensor {

@@ -10,6 +10,7 @@ use rayon::prelude::*;
 
 use super::base::SharedOut;
 use super::isa::{Isa, isa};
+use super::sgemm::{self, Operand};
 
 pub(crate) use ::gemm::Parallelism;
 
@@ -115,14 +116,58 @@ pub(crate) unsafe fn gemm_call(
     // SAFETY: as the caller promises; each kernel runs only where `isa` (at most what the CPU
     // has) allows it.
     unsafe {
-        match isa() {
+        match (isa(), crate_kernels()) {
+            (isa, false) if sgemm::supports(isa) => sgemm::sgemm(
+                isa,
+                [m, n, k],
+                (dst, dst_rs),
+                read_dst,
+                Operand {
+                    ptr: lhs.0.as_ptr(),
+                    cs: lhs.1,
+                    rs: lhs.2,
+                },
+                Operand {
+                    ptr: rhs.0,
+                    cs: rhs.1,
+                    rs: rhs.2,
+                },
+                match parallelism {
+                    Parallelism::None => 1,
+                    Parallelism::Rayon(0) => rayon::current_num_threads(),
+                    Parallelism::Rayon(n) => n,
+                },
+            ),
             // The gemm crate's own choice: its AVX-512 kernels on this CPU.
-            Isa::Avx512 => call(::gemm::gemm::<f32>, args),
+            (Isa::Avx512, _) => call(::gemm::gemm::<f32>, args),
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => call(avx2_gemm, args),
+            (Isa::Avx2, _) => call(avx2_gemm, args),
             _ => call(portable_gemm, args),
         }
     }
+}
+
+/// 0: not read yet, 1: ours, 2: the gemm crate's.
+static KERNELS: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
+
+/// Whether the gemm crate's kernels run instead of [`sgemm`]'s: `ACT_RS_GEMM=crate`, or
+/// [`use_crate_kernels`] (to compare the two).
+fn crate_kernels() -> bool {
+    use std::sync::atomic::Ordering::Relaxed;
+    match KERNELS.load(Relaxed) {
+        0 => {
+            let from_env = std::env::var("ACT_RS_GEMM").is_ok_and(|v| v == "crate");
+            KERNELS.store(if from_env { 2 } else { 1 }, Relaxed);
+            from_env
+        }
+        k => k == 2,
+    }
+}
+
+/// Runs every later product on the gemm crate's kernels (`true`) or ours (`false`), to compare
+/// them in one process.
+pub fn use_crate_kernels(on: bool) {
+    KERNELS.store(if on { 2 } else { 1 }, std::sync::atomic::Ordering::Relaxed);
 }
 
 type GemmArgs = (
@@ -293,7 +338,7 @@ unsafe fn portable_gemm(
 /// `dst[m, n] (+)= lhs[m, k] · rhs[k, n]`, dst row-major with row stride `dst.1` (added to when
 /// `dst.2`), the operands given by (slice, column stride, row stride) so a transpose is a swap of
 /// strides; on rayon's threads when `parallel`, else on this one.
-pub(crate) fn gemm_slice(
+pub fn gemm_slice(
     [m, n, k]: [usize; 3],
     dst: (&mut [f32], usize, bool),
     lhs: (&[f32], usize, usize),

@@ -5,7 +5,8 @@
 //! - [`isa`]: the instruction set the kernels dispatch to (`ACT_RS_MAX_ISA` caps it).
 //! - [`profile`]: op-group timers for the benches' `--profile`.
 //! - [`base`]: what every kernel shares (a Flex tensor's values, in-place updates, the pointer
-//!   parallel tasks write through); [`gemm`]: the one wrapper of the gemm crate.
+//!   parallel tasks write through); [`gemm`]: the one entry of every matrix product, to
+//!   [`sgemm`] (our AVX2 and AVX-512 kernels) or the gemm crate.
 //! - Inference: [`trunk`], ResNet-18 to layer4 and the input projection on NHWC maps from plain
 //!   weights ([`winograd`] for the 3x3 stride-1 convolutions); [`streamed`], linear layers of a
 //!   few rows streamed through their weights.
@@ -24,6 +25,7 @@ pub mod isa;
 pub mod layer_norm;
 pub mod linear;
 pub mod profile;
+pub mod sgemm;
 pub mod streamed;
 pub mod trunk;
 pub mod winograd;

@@ -1,0 +1,437 @@
+//! Our own f32 matrix product for AVX2, in the blocked layout of BLIS (Goto's algorithm): the
+//! right operand packed in `KC x NC` blocks of `NR`-column slivers, the left in `MC x KC` blocks
+//! of `MR`-row slivers, and a register-tile microkernel that keeps an `MR x NR` block of the
+//! output in registers over `KC` steps of the reduction: `6 x 16`, 12 accumulators, two loads of
+//! the right sliver and one broadcast per row each step, 15 of AVX2's 16 registers. The output
+//! tile is prefetched when the kernel starts (it comes from L3 or memory; without the prefetch
+//! the products ran at 55-66 GFLOP/s a core instead of 80-85, `time_gemm`).
+//!
+//! AVX-512 keeps the gemm crate's kernels: a `12 x 32` tile written the same way ran no faster
+//! than them on an AMD EPYC (Zen 4), 2 threads (`time_gemm`, alternating in one process).
+//!
+//! The output is row-major (the vectors run along its rows, as every product of ours has it);
+//! the operands take any strides, so a transpose is a swap of strides, resolved while packing.
+//! A product split across threads gives each thread its own columns (where the left operand is
+//! the smaller, so each packs all of it and its part of the right) or its own rows.
+
+use std::cell::RefCell;
+
+use rayon::prelude::*;
+
+use super::base::SharedOut;
+use super::isa::Isa;
+
+/// The reduction block: the right sliver (`KC x NR`, 16 KB) stays in L1 across a block of rows.
+const KC: usize = 256;
+/// Rows of the left operand packed at once (a multiple of `MR`), kept in L2.
+const MC: usize = 96;
+/// Columns of the right operand packed at once (a multiple of `NR`).
+const NC: usize = 2048;
+
+/// An operand: its first element, column stride and row stride (in floats).
+#[derive(Clone, Copy)]
+pub(crate) struct Operand {
+    pub ptr: *const f32,
+    pub cs: usize,
+    pub rs: usize,
+}
+
+// SAFETY: read-only; the callers keep the memory alive and unchanged for the call.
+unsafe impl Send for Operand {}
+unsafe impl Sync for Operand {}
+
+impl Operand {
+    /// Element (row i, column j).
+    #[inline(always)]
+    unsafe fn at(&self, i: usize, j: usize) -> f32 {
+        // SAFETY: the caller keeps (i, j) inside the operand.
+        unsafe { *self.ptr.add(i * self.rs + j * self.cs) }
+    }
+
+    /// The operand from row `i`, column `j` on.
+    fn offset(&self, i: usize, j: usize) -> Operand {
+        Operand {
+            ptr: self.ptr.wrapping_add(i * self.rs + j * self.cs),
+            ..*self
+        }
+    }
+}
+
+/// A microkernel: `c[MR x NR] (+)= a_sliver · b_sliver` over `kc` steps, `c` row-major with
+/// rows `rs_c` apart.
+type Kernel =
+    unsafe fn(kc: usize, a: *const f32, b: *const f32, c: *mut f32, rs_c: usize, add: bool);
+
+/// The register tile of one instruction set.
+#[derive(Clone, Copy)]
+struct Tile {
+    mr: usize,
+    nr: usize,
+    kernel: Kernel,
+}
+
+fn tile(isa: Isa) -> Option<Tile> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        match isa {
+            Isa::Avx2 => Some(Tile {
+                mr: 6,
+                nr: 16,
+                kernel: x86::kernel_6x16,
+            }),
+            Isa::Avx512 | Isa::Sse | Isa::Generic => None,
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = isa;
+        None
+    }
+}
+
+/// Whether [`sgemm`] runs at `isa` (else the caller uses the gemm crate's portable kernel).
+pub(crate) fn supports(isa: Isa) -> bool {
+    tile(isa).is_some()
+}
+
+struct Buffers {
+    a: Vec<f32>,
+    b: Vec<f32>,
+}
+
+thread_local! {
+    static BUFFERS: RefCell<Buffers> = const { RefCell::new(Buffers { a: Vec::new(), b: Vec::new() }) };
+}
+
+/// `dst[m x n] (+)= lhs[m x k] · rhs[k x n]`, `dst` row-major with rows `dst_rs` apart (added to
+/// when `read_dst`), on up to `threads` of rayon's threads.
+///
+/// # Safety
+/// `isa` must be at most what the CPU has and [`supports`] it. `dst` must be valid for writes of
+/// the `m x n` block (reads too when `read_dst`), and the operands for reads of every element
+/// their strides reach; `dst` must not overlap them.
+pub(crate) unsafe fn sgemm(
+    isa: Isa,
+    [m, n, k]: [usize; 3],
+    (dst, dst_rs): (*mut f32, usize),
+    read_dst: bool,
+    lhs: Operand,
+    rhs: Operand,
+    threads: usize,
+) {
+    let Some(t) = tile(isa) else {
+        unreachable!("sgemm is called only where `supports` holds")
+    };
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !read_dst {
+            for i in 0..m {
+                // SAFETY: row i of the block, inside dst as the caller promises.
+                unsafe { std::ptr::write_bytes(dst.add(i * dst_rs), 0, n) };
+            }
+        }
+        return;
+    }
+    let out = SharedOut(dst);
+    // Split where each thread gets at least a few tiles' worth of its dimension.
+    let by_columns = m <= n;
+    let (len, unit) = if by_columns { (n, t.nr) } else { (m, t.mr) };
+    let parts = threads.max(1).min(len.div_ceil(unit * 4)).max(1);
+    if parts == 1 {
+        // SAFETY: as the caller promises.
+        unsafe { serial(t, [0, m], [0, n], k, out, dst_rs, read_dst, lhs, rhs) };
+        return;
+    }
+    let per = len.div_ceil(parts).next_multiple_of(unit);
+    (0..len.div_ceil(per)).into_par_iter().for_each(|p| {
+        let (start, end) = (p * per, ((p + 1) * per).min(len));
+        let (rows, cols) = if by_columns {
+            ([0, m], [start, end])
+        } else {
+            ([start, end], [0, n])
+        };
+        // SAFETY: each part writes its own rows or columns of dst.
+        unsafe { serial(t, rows, cols, k, out, dst_rs, read_dst, lhs, rhs) };
+    });
+}
+
+/// Rows `rows` and columns `cols` of the product on this thread.
+#[allow(clippy::too_many_arguments)]
+unsafe fn serial(
+    t: Tile,
+    [m0, m1]: [usize; 2],
+    [n0, n1]: [usize; 2],
+    k: usize,
+    dst: SharedOut,
+    dst_rs: usize,
+    read_dst: bool,
+    lhs: Operand,
+    rhs: Operand,
+) {
+    BUFFERS.with(|cell| {
+        let mut fresh;
+        let mut guard = cell.try_borrow_mut();
+        let bufs = match guard.as_deref_mut() {
+            Ok(b) => b,
+            Err(_) => {
+                fresh = Buffers {
+                    a: Vec::new(),
+                    b: Vec::new(),
+                };
+                &mut fresh
+            }
+        };
+        let mut tile_buf = [0f32; 6 * 16];
+        for jc in (n0..n1).step_by(NC) {
+            let nc = NC.min(n1 - jc);
+            let slivers_n = nc.div_ceil(t.nr);
+            for pc in (0..k).step_by(KC) {
+                let kc = KC.min(k - pc);
+                // SAFETY: rows pc..pc+kc and columns jc..jc+nc are inside rhs.
+                unsafe { pack_b(&mut bufs.b, rhs.offset(pc, jc), kc, nc, t.nr) };
+                let add = read_dst || pc > 0;
+                for ic in (m0..m1).step_by(MC) {
+                    let mc = MC.min(m1 - ic);
+                    // SAFETY: rows ic..ic+mc and columns pc..pc+kc are inside lhs.
+                    unsafe { pack_a(&mut bufs.a, lhs.offset(ic, pc), mc, kc, t.mr) };
+                    for jr in 0..slivers_n {
+                        let nr = t.nr.min(nc - jr * t.nr);
+                        let b = bufs.b[jr * kc * t.nr..].as_ptr();
+                        for ir in 0..mc.div_ceil(t.mr) {
+                            let mr = t.mr.min(mc - ir * t.mr);
+                            let a = bufs.a[ir * kc * t.mr..].as_ptr();
+                            // SAFETY: (row ic + ir·MR, column jc + jr·NR) starts a tile of
+                            // the block the caller gave this thread.
+                            let c =
+                                unsafe { dst.0.add((ic + ir * t.mr) * dst_rs + jc + jr * t.nr) };
+                            if mr == t.mr && nr == t.nr {
+                                // SAFETY: a whole tile inside dst; the slivers hold kc steps.
+                                unsafe { (t.kernel)(kc, a, b, c, dst_rs, add) };
+                            } else {
+                                // A partial tile: computed whole into the buffer (the packed
+                                // slivers are zero-padded), then its valid part added.
+                                // SAFETY: the buffer holds MR x NR floats, rows NR apart.
+                                unsafe { (t.kernel)(kc, a, b, tile_buf.as_mut_ptr(), t.nr, false) };
+                                for i in 0..mr {
+                                    for j in 0..nr {
+                                        // SAFETY: (i, j) of the tile is inside dst.
+                                        unsafe {
+                                            let d = c.add(i * dst_rs + j);
+                                            let v = tile_buf[i * t.nr + j];
+                                            *d = if add { *d + v } else { v };
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    });
+}
+
+/// `rhs[kc x nc]` into `NR`-column slivers, each `kc` rows of `NR` floats (zeros past `nc`).
+unsafe fn pack_b(buf: &mut Vec<f32>, rhs: Operand, kc: usize, nc: usize, nr: usize) {
+    let slivers = nc.div_ceil(nr);
+    buf.clear();
+    buf.resize(slivers * kc * nr, 0.0);
+    for s in 0..slivers {
+        let (j0, w) = (s * nr, nr.min(nc - s * nr));
+        let out = &mut buf[s * kc * nr..][..kc * nr];
+        for (p, row) in out.chunks_exact_mut(nr).enumerate() {
+            if rhs.cs == 1 {
+                // SAFETY: row p, columns j0..j0+w are inside rhs.
+                let src = unsafe { std::slice::from_raw_parts(rhs.ptr.add(p * rhs.rs + j0), w) };
+                row[..w].copy_from_slice(src);
+            } else {
+                for (j, v) in row[..w].iter_mut().enumerate() {
+                    // SAFETY: as above.
+                    *v = unsafe { rhs.at(p, j0 + j) };
+                }
+            }
+        }
+    }
+}
+
+/// `lhs[mc x kc]` into `MR`-row slivers, each `kc` steps of `MR` floats (zeros past `mc`).
+unsafe fn pack_a(buf: &mut Vec<f32>, lhs: Operand, mc: usize, kc: usize, mr: usize) {
+    let slivers = mc.div_ceil(mr);
+    buf.clear();
+    buf.resize(slivers * kc * mr, 0.0);
+    for s in 0..slivers {
+        let (i0, h) = (s * mr, mr.min(mc - s * mr));
+        let out = &mut buf[s * kc * mr..][..kc * mr];
+        if lhs.rs == 1 {
+            // Column-major lhs (a transpose): each step's MR values are contiguous.
+            for (p, step) in out.chunks_exact_mut(mr).enumerate() {
+                // SAFETY: rows i0..i0+h of column p are inside lhs.
+                let src = unsafe { std::slice::from_raw_parts(lhs.ptr.add(p * lhs.cs + i0), h) };
+                step[..h].copy_from_slice(src);
+            }
+        } else {
+            for i in 0..h {
+                for p in 0..kc {
+                    // SAFETY: (i0 + i, p) is inside lhs.
+                    out[p * mr + i] = unsafe { lhs.at(i0 + i, p) };
+                }
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use std::arch::x86_64::*;
+
+    /// The AVX2 tile: 6 rows x 16 columns in 12 registers.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn kernel_6x16(
+        kc: usize,
+        a: *const f32,
+        b: *const f32,
+        c: *mut f32,
+        rs_c: usize,
+        add: bool,
+    ) {
+        const MR: usize = 6;
+        let mut acc = [[_mm256_setzero_ps(); 2]; MR];
+        // SAFETY (whole body): the slivers hold kc steps of MR and 16 floats; c a 6 x 16 tile.
+        unsafe {
+            // The output tile comes from far caches or memory: asked for now, it is there when
+            // the sums are done.
+            for i in 0..MR {
+                _mm_prefetch::<_MM_HINT_T0>(c.add(i * rs_c).cast());
+                _mm_prefetch::<_MM_HINT_T0>(c.add(i * rs_c + 15).cast());
+            }
+            for p in 0..kc {
+                let b0 = _mm256_loadu_ps(b.add(p * 16));
+                let b1 = _mm256_loadu_ps(b.add(p * 16 + 8));
+                let ap = a.add(p * MR);
+                for (i, row) in acc.iter_mut().enumerate() {
+                    let ai = _mm256_broadcast_ss(&*ap.add(i));
+                    row[0] = _mm256_fmadd_ps(ai, b0, row[0]);
+                    row[1] = _mm256_fmadd_ps(ai, b1, row[1]);
+                }
+            }
+            for (i, row) in acc.iter().enumerate() {
+                let ci = c.add(i * rs_c);
+                for (h, v) in row.iter().enumerate() {
+                    let v = if add {
+                        _mm256_add_ps(_mm256_loadu_ps(ci.add(8 * h)), *v)
+                    } else {
+                        *v
+                    };
+                    _mm256_storeu_ps(ci.add(8 * h), v);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Against a plain triple loop in f64, for every instruction set this CPU runs, on shapes
+    /// with partial tiles, several reduction and column blocks, both operand layouts, both
+    /// splits across threads and `read_dst`.
+    #[test]
+    fn matches_a_plain_product() {
+        let isas: Vec<Isa> = [Isa::Avx2]
+            .into_iter()
+            .filter(|i| *i <= super::super::isa::detected() && supports(*i))
+            .collect();
+        for isa in isas {
+            for [m, n, k] in [
+                [1, 1, 1],
+                [7, 17, 3],
+                [13, 33, 300],
+                [100, 40, 513],
+                [40, 2100, 70],
+                [97, 65, 0],
+            ] {
+                for (transpose_a, transpose_b) in [(false, false), (true, false), (false, true)] {
+                    for read_dst in [false, true] {
+                        for threads in [1, 2] {
+                            check(isa, [m, n, k], transpose_a, transpose_b, read_dst, threads);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    fn check(isa: Isa, [m, n, k]: [usize; 3], ta: bool, tb: bool, read: bool, threads: usize) {
+        let a: Vec<f32> = (0..m * k)
+            .map(|i| ((i * 37 % 101) as f32 - 50.0) / 64.0)
+            .collect();
+        let b: Vec<f32> = (0..k * n)
+            .map(|i| ((i * 53 % 89) as f32 - 44.0) / 32.0)
+            .collect();
+        // Row-major, or column-major (its transpose stored row-major).
+        let lhs = if ta {
+            Operand {
+                ptr: a.as_ptr(),
+                cs: m,
+                rs: 1,
+            }
+        } else {
+            Operand {
+                ptr: a.as_ptr(),
+                cs: 1,
+                rs: k,
+            }
+        };
+        let rhs = if tb {
+            Operand {
+                ptr: b.as_ptr(),
+                cs: k,
+                rs: 1,
+            }
+        } else {
+            Operand {
+                ptr: b.as_ptr(),
+                cs: 1,
+                rs: n,
+            }
+        };
+        // dst rows 3 floats wider than n: the gap must stay untouched.
+        let rs = n + 3;
+        let mut dst: Vec<f32> = (0..m * rs).map(|i| (i % 7) as f32).collect();
+        let before = dst.clone();
+        // SAFETY: dst holds m rows of rs >= n floats; the operands cover their strides.
+        unsafe {
+            sgemm(
+                isa,
+                [m, n, k],
+                (dst.as_mut_ptr(), rs),
+                read,
+                lhs,
+                rhs,
+                threads,
+            )
+        };
+        for i in 0..m {
+            for j in 0..rs {
+                let got = dst[i * rs + j];
+                if j >= n {
+                    assert_eq!(got, before[i * rs + j], "{isa} gap touched");
+                    continue;
+                }
+                let mut want = if read { before[i * rs + j] as f64 } else { 0.0 };
+                for p in 0..k {
+                    // SAFETY: inside the operands.
+                    want += unsafe { lhs.at(i, p) as f64 * rhs.at(p, j) as f64 };
+                }
+                let tol = 1e-5 * (1.0 + want.abs()) * (k as f64).sqrt().max(1.0);
+                assert!(
+                    (got as f64 - want).abs() <= tol,
+                    "{isa} {m}x{n}x{k} ta {ta} tb {tb} read {read} threads {threads} at ({i},{j}): {got} vs {want}"
+                );
+            }
+        }
+    }
+}
