@@ -65,7 +65,52 @@ fn bench_json_has_the_promised_fields() {
             assert!(v[k][f].is_number(), "{k}.{f}");
         }
     }
-    for k in ["first_call_ms", "peak_rss_mb", "device", "threads"] {
+    for k in ["first_call_ms", "peak_rss_mb", "device", "threads", "isa"] {
         assert!(!v[k].is_null(), "{k}");
     }
+    assert!(v.get("profile").is_none(), "a profile only with --profile");
+}
+
+/// `--profile` adds the op groups of a chunk: the linears' FLOPs, the rest, and a total whose
+/// time is the groups' sum; `ACT_RS_MAX_ISA` caps the instruction set the JSON names, and a
+/// value it does not know is an error naming it.
+#[test]
+fn bench_profile_names_the_groups_and_the_isa() {
+    let run = |isa: &str| {
+        Command::new(env!("CARGO_BIN_EXE_act-infer"))
+            .args(["bench", "--checkpoint"])
+            .arg(fixtures().join("policy_state"))
+            .args(["--iters", "2", "--threads", "1", "--json", "--profile"])
+            .env("ACT_RS_MAX_ISA", isa)
+            .output()
+            .unwrap()
+    };
+    let st = run("sse");
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&st.stdout).unwrap();
+    assert_eq!(v["isa"], "sse");
+    let p = &v["profile"];
+    assert_eq!(p["isa"], "sse");
+    let rows = p["rows"].as_array().unwrap();
+    let row = |g: &str| rows.iter().find(|r| r["group"] == g).cloned();
+    let total = row("total").expect("a total row");
+    let groups: f64 = rows
+        .iter()
+        .filter(|r| r["group"] != "total" && !r["group"].as_str().unwrap().starts_with("allocator"))
+        .map(|r| r["ms"].as_f64().unwrap())
+        .sum();
+    assert!((groups - total["ms"].as_f64().unwrap()).abs() < 1e-6 * (1.0 + groups));
+    assert!(total["gflop"].as_f64().unwrap() > 0.0, "{total}");
+    assert!(row("attention projections").is_some() && row("feed-forward").is_some());
+    let bad = run("avx3");
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        err.contains("ACT_RS_MAX_ISA") && err.contains("avx3"),
+        "{err}"
+    );
 }

@@ -117,7 +117,7 @@ pub(crate) unsafe fn gemm_call(
     // has) allows it.
     unsafe {
         match (isa(), crate_kernels()) {
-            (isa, false) if sgemm::supports(isa) => sgemm::sgemm(
+            (isa, false) if sgemm::supports(isa) && m >= sgemm::MIN_ROWS => sgemm::sgemm(
                 isa,
                 [m, n, k],
                 (dst, dst_rs),

@@ -28,6 +28,11 @@ const MC: usize = 96;
 /// Columns of the right operand packed at once (a multiple of `NR`).
 const NC: usize = 2048;
 
+/// Products of fewer output rows go to the gemm crate's kernels: ours packs the whole right
+/// operand every call, which a few rows (the inference trunk's deep layers: 48 pixels against
+/// 2304 x 256 weights at 96x128) do not repay.
+pub(crate) const MIN_ROWS: usize = 64;
+
 /// An operand: its first element, column stride and row stride (in floats).
 #[derive(Clone, Copy)]
 pub(crate) struct Operand {
@@ -94,15 +99,6 @@ pub(crate) fn supports(isa: Isa) -> bool {
     tile(isa).is_some()
 }
 
-struct Buffers {
-    a: Vec<f32>,
-    b: Vec<f32>,
-}
-
-thread_local! {
-    static BUFFERS: RefCell<Buffers> = const { RefCell::new(Buffers { a: Vec::new(), b: Vec::new() }) };
-}
-
 /// `dst[m x n] (+)= lhs[m x k] · rhs[k x n]`, `dst` row-major with rows `dst_rs` apart (added to
 /// when `read_dst`), on up to `threads` of rayon's threads.
 ///
@@ -135,33 +131,53 @@ pub(crate) unsafe fn sgemm(
         return;
     }
     let out = SharedOut(dst);
-    // Split where each thread gets at least a few tiles' worth of its dimension.
+    // Where the left operand is the smaller (m <= n), each thread takes its own columns and packs
+    // all of it; else the threads share each packed block of the right operand and take their
+    // own rows, so the larger operand is packed once.
     let by_columns = m <= n;
     let (len, unit) = if by_columns { (n, t.nr) } else { (m, t.mr) };
     let parts = threads.max(1).min(len.div_ceil(unit * 4)).max(1);
     if parts == 1 {
         // SAFETY: as the caller promises.
-        unsafe { serial(t, [0, m], [0, n], k, out, dst_rs, read_dst, lhs, rhs) };
+        unsafe { serial(t, [0, n], k, out, dst_rs, read_dst, lhs, rhs, [0, m], 1) };
         return;
     }
-    let per = len.div_ceil(parts).next_multiple_of(unit);
-    (0..len.div_ceil(per)).into_par_iter().for_each(|p| {
-        let (start, end) = (p * per, ((p + 1) * per).min(len));
-        let (rows, cols) = if by_columns {
-            ([0, m], [start, end])
-        } else {
-            ([start, end], [0, n])
-        };
-        // SAFETY: each part writes its own rows or columns of dst.
-        unsafe { serial(t, rows, cols, k, out, dst_rs, read_dst, lhs, rhs) };
-    });
+    if by_columns {
+        let per = n.div_ceil(parts).next_multiple_of(t.nr);
+        (0..n.div_ceil(per)).into_par_iter().for_each(|p| {
+            let cols = [p * per, ((p + 1) * per).min(n)];
+            // SAFETY: each part writes its own columns of dst.
+            unsafe { serial(t, cols, k, out, dst_rs, read_dst, lhs, rhs, [0, m], 1) };
+        });
+    } else {
+        // SAFETY: as the caller promises.
+        unsafe { serial(t, [0, n], k, out, dst_rs, read_dst, lhs, rhs, [0, m], parts) };
+    }
 }
 
-/// Rows `rows` and columns `cols` of the product on this thread.
+thread_local! {
+    static PACKED_A: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    static PACKED_B: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` on this thread's buffer of `cell` (a fresh one if it is in use: a task stolen while
+/// this thread waits).
+fn with_buffer<R>(
+    cell: &'static std::thread::LocalKey<RefCell<Vec<f32>>>,
+    f: impl FnOnce(&mut Vec<f32>) -> R,
+) -> R {
+    cell.with(|c| match c.try_borrow_mut() {
+        Ok(mut b) => f(&mut b),
+        Err(_) => f(&mut Vec::new()),
+    })
+}
+
+/// Columns `cols` of rows `rows` of the product: each `KC x NC` block of the right operand packed
+/// (in parallel when `parts > 1`), then the rows in `parts` parallel ranges, each packing its
+/// own `MC x KC` blocks of the left operand.
 #[allow(clippy::too_many_arguments)]
 unsafe fn serial(
     t: Tile,
-    [m0, m1]: [usize; 2],
     [n0, n1]: [usize; 2],
     k: usize,
     dst: SharedOut,
@@ -169,61 +185,100 @@ unsafe fn serial(
     read_dst: bool,
     lhs: Operand,
     rhs: Operand,
+    [m0, m1]: [usize; 2],
+    parts: usize,
 ) {
-    BUFFERS.with(|cell| {
-        let mut fresh;
-        let mut guard = cell.try_borrow_mut();
-        let bufs = match guard.as_deref_mut() {
-            Ok(b) => b,
-            Err(_) => {
-                fresh = Buffers {
-                    a: Vec::new(),
-                    b: Vec::new(),
-                };
-                &mut fresh
-            }
-        };
-        let mut tile_buf = [0f32; 6 * 16];
+    let per = (m1 - m0).div_ceil(parts).next_multiple_of(t.mr);
+    with_buffer(&PACKED_B, |b| {
         for jc in (n0..n1).step_by(NC) {
             let nc = NC.min(n1 - jc);
-            let slivers_n = nc.div_ceil(t.nr);
             for pc in (0..k).step_by(KC) {
                 let kc = KC.min(k - pc);
                 // SAFETY: rows pc..pc+kc and columns jc..jc+nc are inside rhs.
-                unsafe { pack_b(&mut bufs.b, rhs.offset(pc, jc), kc, nc, t.nr) };
+                unsafe { pack_b(b, rhs.offset(pc, jc), kc, nc, t.nr, parts > 1) };
                 let add = read_dst || pc > 0;
-                for ic in (m0..m1).step_by(MC) {
-                    let mc = MC.min(m1 - ic);
-                    // SAFETY: rows ic..ic+mc and columns pc..pc+kc are inside lhs.
-                    unsafe { pack_a(&mut bufs.a, lhs.offset(ic, pc), mc, kc, t.mr) };
-                    for jr in 0..slivers_n {
-                        let nr = t.nr.min(nc - jr * t.nr);
-                        let b = bufs.b[jr * kc * t.nr..].as_ptr();
-                        for ir in 0..mc.div_ceil(t.mr) {
-                            let mr = t.mr.min(mc - ir * t.mr);
-                            let a = bufs.a[ir * kc * t.mr..].as_ptr();
-                            // SAFETY: (row ic + ir·MR, column jc + jr·NR) starts a tile of
-                            // the block the caller gave this thread.
-                            let c =
-                                unsafe { dst.0.add((ic + ir * t.mr) * dst_rs + jc + jr * t.nr) };
-                            if mr == t.mr && nr == t.nr {
-                                // SAFETY: a whole tile inside dst; the slivers hold kc steps.
-                                unsafe { (t.kernel)(kc, a, b, c, dst_rs, add) };
-                            } else {
-                                // A partial tile: computed whole into the buffer (the packed
-                                // slivers are zero-padded), then its valid part added.
-                                // SAFETY: the buffer holds MR x NR floats, rows NR apart.
-                                unsafe { (t.kernel)(kc, a, b, tile_buf.as_mut_ptr(), t.nr, false) };
-                                for i in 0..mr {
-                                    for j in 0..nr {
-                                        // SAFETY: (i, j) of the tile is inside dst.
-                                        unsafe {
-                                            let d = c.add(i * dst_rs + j);
-                                            let v = tile_buf[i * t.nr + j];
-                                            *d = if add { *d + v } else { v };
-                                        }
-                                    }
-                                }
+                let block = Block {
+                    b: &b[..],
+                    jc,
+                    nc,
+                    pc,
+                    kc,
+                    add,
+                };
+                let rows = |p: usize| [m0 + p * per, (m0 + (p + 1) * per).min(m1)];
+                if parts > 1 {
+                    (0..(m1 - m0).div_ceil(per)).into_par_iter().for_each(|p| {
+                        // SAFETY: each part writes its own rows of the block's columns.
+                        unsafe { row_blocks(t, &block, rows(p), dst, dst_rs, lhs) };
+                    });
+                } else {
+                    // SAFETY: as the caller promises.
+                    unsafe { row_blocks(t, &block, [m0, m1], dst, dst_rs, lhs) };
+                }
+            }
+        }
+    });
+}
+
+/// One packed block of the right operand: rows `pc..pc + kc`, columns `jc..jc + nc`.
+struct Block<'a> {
+    b: &'a [f32],
+    jc: usize,
+    nc: usize,
+    pc: usize,
+    kc: usize,
+    /// Add to dst (a later block of the reduction, or `read_dst`).
+    add: bool,
+}
+
+/// Rows `m0..m1` of the block's columns: `MC x KC` blocks of lhs packed, then the tiles.
+unsafe fn row_blocks(
+    t: Tile,
+    blk: &Block,
+    [m0, m1]: [usize; 2],
+    dst: SharedOut,
+    dst_rs: usize,
+    lhs: Operand,
+) {
+    let &Block {
+        b,
+        jc,
+        nc,
+        pc,
+        kc,
+        add,
+    } = blk;
+    with_buffer(&PACKED_A, |a_buf| {
+        let mut tile_buf = [0f32; 6 * 16];
+        for ic in (m0..m1).step_by(MC) {
+            let mc = MC.min(m1 - ic);
+            // SAFETY: rows ic..ic+mc and columns pc..pc+kc are inside lhs.
+            unsafe { pack_a(a_buf, lhs.offset(ic, pc), mc, kc, t.mr) };
+            for jr in 0..nc.div_ceil(t.nr) {
+                let nr = t.nr.min(nc - jr * t.nr);
+                let bs = b[jr * kc * t.nr..].as_ptr();
+                for ir in 0..mc.div_ceil(t.mr) {
+                    let mr = t.mr.min(mc - ir * t.mr);
+                    let a = a_buf[ir * kc * t.mr..].as_ptr();
+                    // SAFETY: (row ic + ir·MR, column jc + jr·NR) starts a tile of the block
+                    // the caller gave this thread.
+                    let c = unsafe { dst.0.add((ic + ir * t.mr) * dst_rs + jc + jr * t.nr) };
+                    if mr == t.mr && nr == t.nr {
+                        // SAFETY: a whole tile inside dst; the slivers hold kc steps.
+                        unsafe { (t.kernel)(kc, a, bs, c, dst_rs, add) };
+                        continue;
+                    }
+                    // A partial tile: computed whole into the buffer (the packed slivers are
+                    // zero-padded), then its valid part stored.
+                    // SAFETY: the buffer holds MR x NR floats, rows NR apart.
+                    unsafe { (t.kernel)(kc, a, bs, tile_buf.as_mut_ptr(), t.nr, false) };
+                    for i in 0..mr {
+                        for j in 0..nr {
+                            // SAFETY: (i, j) of the tile is inside dst.
+                            unsafe {
+                                let d = c.add(i * dst_rs + j);
+                                let v = tile_buf[i * t.nr + j];
+                                *d = if add { *d + v } else { v };
                             }
                         }
                     }
@@ -233,14 +288,21 @@ unsafe fn serial(
     });
 }
 
-/// `rhs[kc x nc]` into `NR`-column slivers, each `kc` rows of `NR` floats (zeros past `nc`).
-unsafe fn pack_b(buf: &mut Vec<f32>, rhs: Operand, kc: usize, nc: usize, nr: usize) {
+/// `rhs[kc x nc]` into `NR`-column slivers, each `kc` rows of `NR` floats (zeros past `nc`), the
+/// slivers on rayon's threads when `parallel`.
+unsafe fn pack_b(
+    buf: &mut Vec<f32>,
+    rhs: Operand,
+    kc: usize,
+    nc: usize,
+    nr: usize,
+    parallel: bool,
+) {
     let slivers = nc.div_ceil(nr);
     buf.clear();
     buf.resize(slivers * kc * nr, 0.0);
-    for s in 0..slivers {
+    let sliver = |(s, out): (usize, &mut [f32])| {
         let (j0, w) = (s * nr, nr.min(nc - s * nr));
-        let out = &mut buf[s * kc * nr..][..kc * nr];
         for (p, row) in out.chunks_exact_mut(nr).enumerate() {
             if rhs.cs == 1 {
                 // SAFETY: row p, columns j0..j0+w are inside rhs.
@@ -253,6 +315,11 @@ unsafe fn pack_b(buf: &mut Vec<f32>, rhs: Operand, kc: usize, nc: usize, nr: usi
                 }
             }
         }
+    };
+    if parallel {
+        buf.par_chunks_mut(kc * nr).enumerate().for_each(sliver);
+    } else {
+        buf.chunks_mut(kc * nr).enumerate().for_each(sliver);
     }
 }
 
@@ -306,7 +373,7 @@ mod x86 {
                 _mm_prefetch::<_MM_HINT_T0>(c.add(i * rs_c).cast());
                 _mm_prefetch::<_MM_HINT_T0>(c.add(i * rs_c + 15).cast());
             }
-            for p in 0..kc {
+            let mut step = |p: usize| {
                 let b0 = _mm256_loadu_ps(b.add(p * 16));
                 let b1 = _mm256_loadu_ps(b.add(p * 16 + 8));
                 let ap = a.add(p * MR);
@@ -315,6 +382,19 @@ mod x86 {
                     row[0] = _mm256_fmadd_ps(ai, b0, row[0]);
                     row[1] = _mm256_fmadd_ps(ai, b1, row[1]);
                 }
+            };
+            // Four steps a loop: the loop's own instructions are a fifth of a step's.
+            let mut p = 0;
+            while p + 4 <= kc {
+                step(p);
+                step(p + 1);
+                step(p + 2);
+                step(p + 3);
+                p += 4;
+            }
+            while p < kc {
+                step(p);
+                p += 1;
             }
             for (i, row) in acc.iter().enumerate() {
                 let ci = c.add(i * rs_c);
