@@ -132,27 +132,28 @@ pub(crate) unsafe fn sgemm(
     }
     let out = SharedOut(dst);
     // Where the left operand is the smaller (m <= n), each thread takes its own columns and packs
-    // all of it; else the threads share each packed block of the right operand and take their
-    // own rows, so the larger operand is packed once.
+    // all of it; else its own rows, packing all of the right operand. (Rows sharing each packed
+    // block of the right operand, packed by both threads, measured no faster: a 480x640 chunk
+    // at AVX2 went from 0.66-0.92x PyTorch to 0.96-1.06x.)
     let by_columns = m <= n;
     let (len, unit) = if by_columns { (n, t.nr) } else { (m, t.mr) };
     let parts = threads.max(1).min(len.div_ceil(unit * 4)).max(1);
     if parts == 1 {
         // SAFETY: as the caller promises.
-        unsafe { serial(t, [0, n], k, out, dst_rs, read_dst, lhs, rhs, [0, m], 1) };
+        unsafe { serial(t, [0, m], [0, n], k, out, dst_rs, read_dst, lhs, rhs) };
         return;
     }
-    if by_columns {
-        let per = n.div_ceil(parts).next_multiple_of(t.nr);
-        (0..n.div_ceil(per)).into_par_iter().for_each(|p| {
-            let cols = [p * per, ((p + 1) * per).min(n)];
-            // SAFETY: each part writes its own columns of dst.
-            unsafe { serial(t, cols, k, out, dst_rs, read_dst, lhs, rhs, [0, m], 1) };
-        });
-    } else {
-        // SAFETY: as the caller promises.
-        unsafe { serial(t, [0, n], k, out, dst_rs, read_dst, lhs, rhs, [0, m], parts) };
-    }
+    let per = len.div_ceil(parts).next_multiple_of(unit);
+    (0..len.div_ceil(per)).into_par_iter().for_each(|p| {
+        let (start, end) = (p * per, ((p + 1) * per).min(len));
+        let (rows, cols) = if by_columns {
+            ([0, m], [start, end])
+        } else {
+            ([start, end], [0, n])
+        };
+        // SAFETY: each part writes its own rows or columns of dst.
+        unsafe { serial(t, rows, cols, k, out, dst_rs, read_dst, lhs, rhs) };
+    });
 }
 
 thread_local! {
@@ -172,12 +173,12 @@ fn with_buffer<R>(
     })
 }
 
-/// Columns `cols` of rows `rows` of the product: each `KC x NC` block of the right operand packed
-/// (in parallel when `parts > 1`), then the rows in `parts` parallel ranges, each packing its
-/// own `MC x KC` blocks of the left operand.
+/// Rows `rows` and columns `cols` of the product on this thread: each `KC x NC` block of the
+/// right operand packed, then the rows in `MC x KC` blocks of the left.
 #[allow(clippy::too_many_arguments)]
 unsafe fn serial(
     t: Tile,
+    [m0, m1]: [usize; 2],
     [n0, n1]: [usize; 2],
     k: usize,
     dst: SharedOut,
@@ -185,36 +186,24 @@ unsafe fn serial(
     read_dst: bool,
     lhs: Operand,
     rhs: Operand,
-    [m0, m1]: [usize; 2],
-    parts: usize,
 ) {
-    let per = (m1 - m0).div_ceil(parts).next_multiple_of(t.mr);
     with_buffer(&PACKED_B, |b| {
         for jc in (n0..n1).step_by(NC) {
             let nc = NC.min(n1 - jc);
             for pc in (0..k).step_by(KC) {
                 let kc = KC.min(k - pc);
                 // SAFETY: rows pc..pc+kc and columns jc..jc+nc are inside rhs.
-                unsafe { pack_b(b, rhs.offset(pc, jc), kc, nc, t.nr, parts > 1) };
-                let add = read_dst || pc > 0;
+                unsafe { pack_b(b, rhs.offset(pc, jc), kc, nc, t.nr) };
                 let block = Block {
                     b: &b[..],
                     jc,
                     nc,
                     pc,
                     kc,
-                    add,
+                    add: read_dst || pc > 0,
                 };
-                let rows = |p: usize| [m0 + p * per, (m0 + (p + 1) * per).min(m1)];
-                if parts > 1 {
-                    (0..(m1 - m0).div_ceil(per)).into_par_iter().for_each(|p| {
-                        // SAFETY: each part writes its own rows of the block's columns.
-                        unsafe { row_blocks(t, &block, rows(p), dst, dst_rs, lhs) };
-                    });
-                } else {
-                    // SAFETY: as the caller promises.
-                    unsafe { row_blocks(t, &block, [m0, m1], dst, dst_rs, lhs) };
-                }
+                // SAFETY: as the caller promises.
+                unsafe { row_blocks(t, &block, [m0, m1], dst, dst_rs, lhs) };
             }
         }
     });
@@ -288,16 +277,8 @@ unsafe fn row_blocks(
     });
 }
 
-/// `rhs[kc x nc]` into `NR`-column slivers, each `kc` rows of `NR` floats (zeros past `nc`), the
-/// slivers on rayon's threads when `parallel`.
-unsafe fn pack_b(
-    buf: &mut Vec<f32>,
-    rhs: Operand,
-    kc: usize,
-    nc: usize,
-    nr: usize,
-    parallel: bool,
-) {
+/// `rhs[kc x nc]` into `NR`-column slivers, each `kc` rows of `NR` floats (zeros past `nc`).
+unsafe fn pack_b(buf: &mut Vec<f32>, rhs: Operand, kc: usize, nc: usize, nr: usize) {
     let slivers = nc.div_ceil(nr);
     buf.clear();
     buf.resize(slivers * kc * nr, 0.0);
@@ -316,11 +297,7 @@ unsafe fn pack_b(
             }
         }
     };
-    if parallel {
-        buf.par_chunks_mut(kc * nr).enumerate().for_each(sliver);
-    } else {
-        buf.chunks_mut(kc * nr).enumerate().for_each(sliver);
-    }
+    buf.chunks_mut(kc * nr).enumerate().for_each(sliver);
 }
 
 /// `lhs[mc x kc]` into `MR`-row slivers, each `kc` steps of `MR` floats (zeros past `mc`).
