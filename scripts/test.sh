@@ -14,9 +14,11 @@ export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/act-rs/target}"
 # here too: enabling wgpu changes the features of shared crates (serde, hashbrown, ...), so a
 # separate wgpu build would compile most of the dependency tree a second time.
 cargo test --workspace --features act-infer/wgpu-backend,act-train/wgpu-backend
-# The network's tests (LeRobot parity, gradients, the kernels) again with the kernels capped at
-# AVX2, so our AVX2 matrix kernel is held to the same tolerances on an AVX-512 machine too (the
+# The unit tests and the network's LeRobot parity tests again with the kernels capped at AVX2,
+# so our AVX2 matrix kernel is held to the same tolerances on an AVX-512 machine too (the
 # same build: ACT_RS_MAX_ISA is read at run time).
-ACT_RS_MAX_ISA=avx2 cargo test -p act-model --features act-infer/wgpu-backend,act-train/wgpu-backend
+# The same packages and features as above, so nothing is rebuilt.
+ACT_RS_MAX_ISA=avx2 cargo test --workspace --features act-infer/wgpu-backend,act-train/wgpu-backend \
+  --lib --test lerobot_parity --test dropout_seed
 # The wgpu tests again with burn's kernel fusion on (rebuilds burn and cubecl only).
 cargo test -p act-infer -p act-train --features act-infer/wgpu,act-train/wgpu --test wgpu

@@ -1,10 +1,12 @@
-//! The one wrapper of the gemm crate: every matrix product of the CPU kernels (convolutions,
-//! Winograd's per-point products, the transformer's linears and attention) goes through here.
+//! The one entry of every matrix product of the CPU kernels (convolutions, Winograd's per-point
+//! products, the transformer's linears and attention): at AVX2 our own kernel
+//! ([`super::sgemm`]) for products of at least [`super::sgemm::MIN_ROWS`] rows, otherwise the
+//! gemm crate's kernels of the instruction set [`super::isa::isa`] allows (the crate's own
+//! dispatch cannot be capped, so its per-ISA kernels are called here).
 //!
-//! The gemm crate takes raw pointers with column and row strides, so a transpose is a swap of
-//! strides; these functions take the operands as (slice, column stride, row stride), check that
-//! the strides stay inside the slices, and choose how the product is split across rayon's
-//! threads.
+//! Operands are (slice, column stride, row stride), so a transpose is a swap of strides; these
+//! functions check that the strides stay inside the slices, and choose how the product is split
+//! across rayon's threads.
 
 use rayon::prelude::*;
 
@@ -221,6 +223,7 @@ unsafe fn call(f: GemmFn, (m, n, k, dst, rs, read, l, lcs, lrs, r, rcs, rrs, par
 /// The gemm crate's AVX2 + FMA kernels (8 lanes, 16x6 register tiles: 12 accumulators in 16
 /// registers), which its own dispatch passes over on an AVX-512 CPU.
 #[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)] // the gemm crate's signature, to share its call
 unsafe fn avx2_gemm(
     m: usize,
     n: usize,
@@ -281,6 +284,7 @@ unsafe fn avx2_gemm(
 }
 
 /// The gemm crate's portable kernel (what it runs on a CPU without AVX2).
+#[allow(clippy::too_many_arguments)] // the gemm crate's signature, to share its call
 unsafe fn portable_gemm(
     m: usize,
     n: usize,
