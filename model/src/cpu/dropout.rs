@@ -168,9 +168,17 @@ impl Mask {
             fn avx512(mask: &Mask, start: usize, out: &mut [f32]) {
                 mask.fill_scalar(start, out)
             }
-            if isa() == Isa::Avx512 {
+            // AVX2 has no 64-bit lane multiply: the compiler builds each from three 32-bit ones.
+            #[target_feature(enable = "avx2")]
+            fn avx2(mask: &Mask, start: usize, out: &mut [f32]) {
+                mask.fill_scalar(start, out)
+            }
+            match isa() {
                 // SAFETY: the CPU has the features avx512 is compiled for (`isa` detects DQ).
-                return unsafe { avx512(self, start, out) };
+                Isa::Avx512 => return unsafe { avx512(self, start, out) },
+                // SAFETY: the CPU has AVX2.
+                Isa::Avx2 => return unsafe { avx2(self, start, out) },
+                Isa::Sse | Isa::Generic => {}
             }
         }
         self.fill_scalar(start, out)
