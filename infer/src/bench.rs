@@ -208,17 +208,7 @@ impl BenchReport {
         }
         s += &format!("peak RSS          {:8.0} MB\n", self.peak_rss_mb);
         if let Some(a) = &self.adapter {
-            s += &format!(
-                "adapter           {} ({}, {}), fusion {}\n",
-                a.name,
-                a.backend,
-                a.driver,
-                if self.fusion == Some(true) {
-                    "on"
-                } else {
-                    "off"
-                }
-            );
+            s += &format!("adapter           {}\n", a.summary(self.fusion));
         }
         if let Some(p) = &self.profile {
             s += &p.table();

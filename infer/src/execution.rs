@@ -29,9 +29,7 @@ impl Execution {
     pub fn check(&self, chunk_size: usize) -> Result<(), crate::InferError> {
         let bad = |m: String| Err(crate::InferError::Observation(m));
         match *self {
-            Self::Queue { n_action_steps } => {
-                crate::policy::check_n_action_steps(n_action_steps, chunk_size)
-            }
+            Self::Queue { n_action_steps } => check_n_action_steps(n_action_steps, chunk_size),
             Self::Ensemble { coeff } if !coeff.is_finite() => {
                 bad(format!("ensemble coefficient {coeff} is not a number"))
             }
@@ -139,4 +137,14 @@ impl Executor {
             State::Blend(b) => b.update(chunk),
         }
     }
+}
+
+/// n_action_steps must lie in 1..=chunk_size.
+pub fn check_n_action_steps(n: usize, chunk_size: usize) -> Result<(), crate::InferError> {
+    if n == 0 || n > chunk_size {
+        return Err(crate::InferError::Observation(format!(
+            "n_action_steps {n} must be in 1..={chunk_size}"
+        )));
+    }
+    Ok(())
 }

@@ -12,7 +12,7 @@ use crate::InferError;
 use crate::checkpoint::{
     CameraShapes, ENV_STATE, Normalization, STATE, read_config, read_normalization,
 };
-use crate::execution::{Chunk, Execution, Executor};
+use crate::execution::{Chunk, Execution, Executor, check_n_action_steps};
 
 /// A camera frame of `height` x `width` pixels, resized to the checkpoint's size when it differs.
 #[derive(Debug, Clone, PartialEq)]
@@ -377,16 +377,6 @@ impl Policy {
     pub fn cameras(&self) -> &CameraShapes {
         &self.cameras
     }
-}
-
-/// n_action_steps must lie in 1..=chunk_size.
-pub fn check_n_action_steps(n: usize, chunk_size: usize) -> Result<(), InferError> {
-    if n == 0 || n > chunk_size {
-        return Err(InferError::Observation(format!(
-            "n_action_steps {n} must be in 1..={chunk_size}"
-        )));
-    }
-    Ok(())
 }
 
 /// A frame (resized to `size` when it differs, with a triangle filter) to float CHW in [0, 1],

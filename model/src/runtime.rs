@@ -51,6 +51,17 @@ pub struct Adapter {
     pub driver_info: String,
 }
 
+impl Adapter {
+    /// `NAME (API, DRIVER), fusion on|off`: how the benches name the device they ran on.
+    pub fn summary(&self, fusion: Option<bool>) -> String {
+        let fusion = if fusion == Some(true) { "on" } else { "off" };
+        format!(
+            "{} ({}, {}), fusion {fusion}",
+            self.name, self.backend, self.driver
+        )
+    }
+}
+
 /// The adapters wgpu finds, on every graphics API it was built with. burn's default wgpu device
 /// takes the first API that has a real GPU (else the first with a software one), and there the
 /// first adapter of the kind asked for. Empty without the `wgpu` feature.

@@ -241,17 +241,7 @@ impl TrainBench {
             self.peak_rss_mb
         );
         if let Some(a) = &self.adapter {
-            s += &format!(
-                "  on {} ({}, {}), fusion {}\n",
-                a.name,
-                a.backend,
-                a.driver,
-                if self.fusion == Some(true) {
-                    "on"
-                } else {
-                    "off"
-                }
-            );
+            s += &format!("  on {}\n", a.summary(self.fusion));
         }
         if let Some(p) = &self.profile {
             s += &p.table();

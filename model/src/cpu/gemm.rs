@@ -141,10 +141,10 @@ pub(crate) unsafe fn gemm_call(
                 },
             ),
             // The gemm crate's own choice: its AVX-512 kernels on this CPU.
-            (Isa::Avx512, _) => call(::gemm::gemm::<f32>, args),
+            (Isa::Avx512, _) => crate_dispatch(args),
             #[cfg(target_arch = "x86_64")]
-            (Isa::Avx2, _) => call(avx2_gemm, args),
-            _ => call(portable_gemm, args),
+            (Isa::Avx2, _) => avx2_gemm(args),
+            _ => portable_gemm(args),
         }
     }
 }
@@ -172,6 +172,8 @@ pub fn use_crate_kernels(on: bool) {
     KERNELS.store(if on { 2 } else { 1 }, std::sync::atomic::Ordering::Relaxed);
 }
 
+/// A product as the gemm crate takes it, row-major dst (column stride 1), alpha = beta = 1:
+/// `(m, n, k, dst, dst_rs, read_dst, lhs, lhs_cs, lhs_rs, rhs, rhs_cs, rhs_rs, parallelism)`.
 type GemmArgs = (
     usize,
     usize,
@@ -188,156 +190,64 @@ type GemmArgs = (
     Parallelism,
 );
 
-type GemmFn = unsafe fn(
-    usize,
-    usize,
-    usize,
-    *mut f32,
-    isize,
-    isize,
-    bool,
-    *const f32,
-    isize,
-    isize,
-    *const f32,
-    isize,
-    isize,
-    f32,
-    f32,
-    bool,
-    bool,
-    bool,
-    Parallelism,
-);
-
-/// `dst (+)= lhs · rhs` through `f`, row-major dst (column stride 1).
-unsafe fn call(f: GemmFn, (m, n, k, dst, rs, read, l, lcs, lrs, r, rcs, rrs, par): GemmArgs) {
+/// The gemm crate's own dispatch (its widest kernels on this CPU).
+unsafe fn crate_dispatch((m, n, k, dst, rs, read, l, lcs, lrs, r, rcs, rrs, par): GemmArgs) {
     // SAFETY: as the caller of gemm_call promises.
     unsafe {
-        f(
+        ::gemm::gemm(
             m, n, k, dst, 1, rs, read, l, lcs, lrs, r, rcs, rrs, 1.0, 1.0, false, false, false, par,
         )
     }
 }
 
-/// The gemm crate's AVX2 + FMA kernels (8 lanes, 16x6 register tiles: 12 accumulators in 16
-/// registers), which its own dispatch passes over on an AVX-512 CPU.
-#[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)] // the gemm crate's signature, to share its call
-unsafe fn avx2_gemm(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: *mut f32,
-    dst_cs: isize,
-    dst_rs: isize,
-    read_dst: bool,
-    lhs: *const f32,
-    lhs_cs: isize,
-    lhs_rs: isize,
-    rhs: *const f32,
-    rhs_cs: isize,
-    rhs_rs: isize,
-    alpha: f32,
-    beta: f32,
-    _conj_dst: bool,
-    _conj_lhs: bool,
-    _conj_rhs: bool,
-    parallelism: Parallelism,
-) {
-    use gemm_f32::microkernel::fma::f32::{H_M, H_N, H_UKR, MR_DIV_N, NR, UKR};
-    const N: usize = 8;
-    let Some(simd) =
-        <gemm_common::simd::V3 as gemm_common::simd::MixedSimd<f32, f32, f32, f32>>::try_new()
-    else {
-        unreachable!("isa() reports AVX2 and FMA only where the CPU has them")
+/// One of the gemm crate's per-ISA kernel sets, called as its own dispatch would (which its
+/// dispatch passes over when the CPU has a wider one).
+macro_rules! crate_kernels_of {
+    ($(#[$attr:meta])* $name:ident, $($module:ident)::+, $lanes:literal, $simd:expr) => {
+        $(#[$attr])*
+        unsafe fn $name((m, n, k, dst, rs, read, l, lcs, lrs, r, rcs, rrs, par): GemmArgs) {
+            use $($module)::+::{H_M, H_N, H_UKR, MR_DIV_N, NR, UKR};
+            const N: usize = $lanes;
+            // SAFETY: as the caller of gemm_call promises; `$simd` exists only where the CPU
+            // runs the kernels.
+            unsafe {
+                gemm_common::gemm::gemm_basic_generic::<
+                    _,
+                    f32,
+                    N,
+                    { MR_DIV_N * N },
+                    NR,
+                    MR_DIV_N,
+                    H_M,
+                    H_N,
+                >(
+                    $simd, m, n, k, dst, 1, rs, read, l, lcs, lrs, r, rcs, rrs, 1.0, 1.0, false,
+                    false, false, |a, b, c| a * b + c, &UKR, &H_UKR, false, par,
+                )
+            }
+        }
     };
-    // SAFETY: as the caller promises; the CPU has AVX2 and FMA (`simd` exists).
-    unsafe {
-        gemm_common::gemm::gemm_basic_generic::<_, f32, N, { MR_DIV_N * N }, NR, MR_DIV_N, H_M, H_N>(
-            simd,
-            m,
-            n,
-            k,
-            dst,
-            dst_cs,
-            dst_rs,
-            read_dst,
-            lhs,
-            lhs_cs,
-            lhs_rs,
-            rhs,
-            rhs_cs,
-            rhs_rs,
-            alpha,
-            beta,
-            false,
-            false,
-            false,
-            |a, b, c| a * b + c,
-            &UKR,
-            &H_UKR,
-            false,
-            parallelism,
-        )
-    }
 }
 
-/// The gemm crate's portable kernel (what it runs on a CPU without AVX2).
-#[allow(clippy::too_many_arguments)] // the gemm crate's signature, to share its call
-unsafe fn portable_gemm(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: *mut f32,
-    dst_cs: isize,
-    dst_rs: isize,
-    read_dst: bool,
-    lhs: *const f32,
-    lhs_cs: isize,
-    lhs_rs: isize,
-    rhs: *const f32,
-    rhs_cs: isize,
-    rhs_rs: isize,
-    alpha: f32,
-    beta: f32,
-    _conj_dst: bool,
-    _conj_lhs: bool,
-    _conj_rhs: bool,
-    parallelism: Parallelism,
-) {
-    use gemm_f32::microkernel::scalar::f32::{H_M, H_N, H_UKR, MR_DIV_N, NR, UKR};
-    const N: usize = 1;
-    // SAFETY: as the caller promises; the portable kernel needs no CPU feature.
-    unsafe {
-        gemm_common::gemm::gemm_basic_generic::<_, f32, N, { MR_DIV_N * N }, NR, MR_DIV_N, H_M, H_N>(
-            gemm_common::simd::Scalar,
-            m,
-            n,
-            k,
-            dst,
-            dst_cs,
-            dst_rs,
-            read_dst,
-            lhs,
-            lhs_cs,
-            lhs_rs,
-            rhs,
-            rhs_cs,
-            rhs_rs,
-            alpha,
-            beta,
-            false,
-            false,
-            false,
-            |a, b, c| a * b + c,
-            &UKR,
-            &H_UKR,
-            false,
-            parallelism,
-        )
+crate_kernels_of!(
+    /// The gemm crate's AVX2 + FMA kernels (8 lanes, 16x6 register tiles).
+    #[cfg(target_arch = "x86_64")]
+    avx2_gemm,
+    gemm_f32::microkernel::fma::f32,
+    8,
+    match <gemm_common::simd::V3 as gemm_common::simd::MixedSimd<f32, f32, f32, f32>>::try_new() {
+        Some(simd) => simd,
+        None => unreachable!("isa() reports AVX2 and FMA only where the CPU has them"),
     }
-}
+);
+
+crate_kernels_of!(
+    /// The gemm crate's portable kernel (what it runs on a CPU without AVX2).
+    portable_gemm,
+    gemm_f32::microkernel::scalar::f32,
+    1,
+    gemm_common::simd::Scalar
+);
 
 /// `dst[m, n] (+)= lhs[m, k] · rhs[k, n]`, dst row-major with row stride `dst.1` (added to when
 /// `dst.2`), the operands given by (slice, column stride, row stride) so a transpose is a swap of

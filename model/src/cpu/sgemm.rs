@@ -174,7 +174,7 @@ fn with_buffer<R>(
 }
 
 /// Rows `rows` and columns `cols` of the product on this thread: each `KC x NC` block of the
-/// right operand packed, then the rows in `MC x KC` blocks of the left.
+/// right operand packed, then the rows in `MC x KC` blocks of the left, then the tiles.
 #[allow(clippy::too_many_arguments)]
 unsafe fn serial(
     t: Tile,
@@ -188,93 +188,77 @@ unsafe fn serial(
     rhs: Operand,
 ) {
     with_buffer(&PACKED_B, |b| {
-        for jc in (n0..n1).step_by(NC) {
-            let nc = NC.min(n1 - jc);
-            for pc in (0..k).step_by(KC) {
-                let kc = KC.min(k - pc);
-                // SAFETY: rows pc..pc+kc and columns jc..jc+nc are inside rhs.
-                unsafe { pack_b(b, rhs.offset(pc, jc), kc, nc, t.nr) };
-                let block = Block {
-                    b: &b[..],
-                    jc,
-                    nc,
-                    pc,
-                    kc,
-                    add: read_dst || pc > 0,
-                };
-                // SAFETY: as the caller promises.
-                unsafe { row_blocks(t, &block, [m0, m1], dst, dst_rs, lhs) };
-            }
-        }
-    });
-}
-
-/// One packed block of the right operand: rows `pc..pc + kc`, columns `jc..jc + nc`.
-struct Block<'a> {
-    b: &'a [f32],
-    jc: usize,
-    nc: usize,
-    pc: usize,
-    kc: usize,
-    /// Add to dst (a later block of the reduction, or `read_dst`).
-    add: bool,
-}
-
-/// Rows `m0..m1` of the block's columns: `MC x KC` blocks of lhs packed, then the tiles.
-unsafe fn row_blocks(
-    t: Tile,
-    blk: &Block,
-    [m0, m1]: [usize; 2],
-    dst: SharedOut,
-    dst_rs: usize,
-    lhs: Operand,
-) {
-    let &Block {
-        b,
-        jc,
-        nc,
-        pc,
-        kc,
-        add,
-    } = blk;
-    with_buffer(&PACKED_A, |a_buf| {
-        let mut tile_buf = [0f32; 6 * 16];
-        for ic in (m0..m1).step_by(MC) {
-            let mc = MC.min(m1 - ic);
-            // SAFETY: rows ic..ic+mc and columns pc..pc+kc are inside lhs.
-            unsafe { pack_a(a_buf, lhs.offset(ic, pc), mc, kc, t.mr) };
-            for jr in 0..nc.div_ceil(t.nr) {
-                let nr = t.nr.min(nc - jr * t.nr);
-                let bs = b[jr * kc * t.nr..].as_ptr();
-                for ir in 0..mc.div_ceil(t.mr) {
-                    let mr = t.mr.min(mc - ir * t.mr);
-                    let a = a_buf[ir * kc * t.mr..].as_ptr();
-                    // SAFETY: (row ic + ir·MR, column jc + jr·NR) starts a tile of the block
-                    // the caller gave this thread.
-                    let c = unsafe { dst.0.add((ic + ir * t.mr) * dst_rs + jc + jr * t.nr) };
-                    if mr == t.mr && nr == t.nr {
-                        // SAFETY: a whole tile inside dst; the slivers hold kc steps.
-                        unsafe { (t.kernel)(kc, a, bs, c, dst_rs, add) };
-                        continue;
-                    }
-                    // A partial tile: computed whole into the buffer (the packed slivers are
-                    // zero-padded), then its valid part stored.
-                    // SAFETY: the buffer holds MR x NR floats, rows NR apart.
-                    unsafe { (t.kernel)(kc, a, bs, tile_buf.as_mut_ptr(), t.nr, false) };
-                    for i in 0..mr {
-                        for j in 0..nr {
-                            // SAFETY: (i, j) of the tile is inside dst.
-                            unsafe {
-                                let d = c.add(i * dst_rs + j);
-                                let v = tile_buf[i * t.nr + j];
-                                *d = if add { *d + v } else { v };
+        with_buffer(&PACKED_A, |a_buf| {
+            let mut tile_buf = [0f32; 6 * 16];
+            for jc in (n0..n1).step_by(NC) {
+                let nc = NC.min(n1 - jc);
+                for pc in (0..k).step_by(KC) {
+                    let kc = KC.min(k - pc);
+                    // A later block of the reduction adds to what the earlier ones wrote.
+                    let add = read_dst || pc > 0;
+                    // SAFETY: rows pc..pc+kc and columns jc..jc+nc are inside rhs.
+                    unsafe { pack_b(b, rhs.offset(pc, jc), kc, nc, t.nr) };
+                    for ic in (m0..m1).step_by(MC) {
+                        let mc = MC.min(m1 - ic);
+                        // SAFETY: rows ic..ic+mc and columns pc..pc+kc are inside lhs.
+                        unsafe { pack_a(a_buf, lhs.offset(ic, pc), mc, kc, t.mr) };
+                        for jr in 0..nc.div_ceil(t.nr) {
+                            let nr = t.nr.min(nc - jr * t.nr);
+                            let bs = b[jr * kc * t.nr..].as_ptr();
+                            for ir in 0..mc.div_ceil(t.mr) {
+                                let mr = t.mr.min(mc - ir * t.mr);
+                                let a = a_buf[ir * kc * t.mr..].as_ptr();
+                                // SAFETY: (row ic + ir·MR, column jc + jr·NR) starts a tile of
+                                // the block the caller gave this thread.
+                                let c = unsafe {
+                                    dst.0.add((ic + ir * t.mr) * dst_rs + jc + jr * t.nr)
+                                };
+                                if mr == t.mr && nr == t.nr {
+                                    // SAFETY: a whole tile inside dst; the slivers hold kc
+                                    // steps.
+                                    unsafe { (t.kernel)(kc, a, bs, c, dst_rs, add) };
+                                    continue;
+                                }
+                                // A partial tile: computed whole into the buffer (the packed
+                                // slivers are zero-padded), then its valid part stored.
+                                // SAFETY: the buffer holds MR x NR floats, rows NR apart.
+                                unsafe {
+                                    (t.kernel)(kc, a, bs, tile_buf.as_mut_ptr(), t.nr, false)
+                                };
+                                // SAFETY: the tile's valid part is inside dst.
+                                unsafe { store_partial(&tile_buf, t.nr, [mr, nr], c, dst_rs, add) };
                             }
                         }
                     }
                 }
             }
-        }
+        })
     });
+}
+
+/// The valid `mr x nr` part of a tile computed into `tile` (rows `stride` apart) stored at `c`
+/// (rows `dst_rs` apart), added to what is there when `add`.
+///
+/// # Safety
+/// `c` must be valid for reads and writes of that `mr x nr` block.
+unsafe fn store_partial(
+    tile: &[f32],
+    stride: usize,
+    [mr, nr]: [usize; 2],
+    c: *mut f32,
+    dst_rs: usize,
+    add: bool,
+) {
+    for i in 0..mr {
+        for j in 0..nr {
+            // SAFETY: (i, j) is inside the block, as the caller promises.
+            unsafe {
+                let d = c.add(i * dst_rs + j);
+                let v = tile[i * stride + j];
+                *d = if add { *d + v } else { v };
+            }
+        }
+    }
 }
 
 /// `rhs[kc x nc]` into `NR`-column slivers, each `kc` rows of `NR` floats (zeros past `nc`).
@@ -429,32 +413,15 @@ mod tests {
             .map(|i| ((i * 53 % 89) as f32 - 44.0) / 32.0)
             .collect();
         // Row-major, or column-major (its transpose stored row-major).
-        let lhs = if ta {
+        let operand = |v: &[f32], rows: usize, cols: usize, transposed: bool| {
+            let (cs, rs) = if transposed { (rows, 1) } else { (1, cols) };
             Operand {
-                ptr: a.as_ptr(),
-                cs: m,
-                rs: 1,
-            }
-        } else {
-            Operand {
-                ptr: a.as_ptr(),
-                cs: 1,
-                rs: k,
+                ptr: v.as_ptr(),
+                cs,
+                rs,
             }
         };
-        let rhs = if tb {
-            Operand {
-                ptr: b.as_ptr(),
-                cs: k,
-                rs: 1,
-            }
-        } else {
-            Operand {
-                ptr: b.as_ptr(),
-                cs: 1,
-                rs: n,
-            }
-        };
+        let (lhs, rhs) = (operand(&a, m, k, ta), operand(&b, k, n, tb));
         // dst rows 3 floats wider than n: the gap must stay untouched.
         let rs = n + 3;
         let mut dst: Vec<f32> = (0..m * rs).map(|i| (i % 7) as f32).collect();
