@@ -1,7 +1,10 @@
 //! The temporal audit on episodes with known defects, the repair of a dropped frame, the ALOHA
-//! HDF5 import against the arrays h5py wrote, and the dataset card.
+//! HDF5 import against the arrays h5py wrote, the ROS bag import (`import/rosbag.rs`) and the
+//! dataset card.
 
 mod common;
+#[path = "import/rosbag.rs"]
+mod rosbag;
 
 use std::collections::BTreeMap;
 use std::path::Path;

@@ -81,6 +81,18 @@ pub struct AuditReport {
     /// Observation against action timestamps, where both exist.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub alignment: Vec<Alignment>,
+    /// Frames a source stream had no sample for, where an importer resampled several streams
+    /// onto the dataset's clock (the timestamps are uniform; these frames were filled in).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub source_gaps: Vec<SourceGap>,
+}
+
+/// Frames of an episode where one source stream (a ROS topic) had no message near the tick.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SourceGap {
+    pub episode_index: usize,
+    pub stream: String,
+    pub frames: Vec<usize>,
 }
 
 /// Audits one episode's timestamps (seconds).
@@ -169,6 +181,7 @@ pub fn audit_timestamps(episodes: &[Vec<f64>], cfg: &AuditConfig) -> AuditReport
         episodes: audits,
         streams: Default::default(),
         alignment: Vec::new(),
+        source_gaps: Vec::new(),
     }
 }
 
@@ -308,6 +321,16 @@ impl AuditReport {
                 s,
                 "observation/action alignment: worst offset {:.2} ms; misaligned episodes {bad:?}",
                 worst * 1e3
+            );
+        }
+        for g in &self.source_gaps {
+            let _ = writeln!(
+                s,
+                "episode {}: source `{}` dropped {} frames (filled in) at {}",
+                g.episode_index,
+                g.stream,
+                g.frames.len(),
+                crate::clock::runs_text(&g.frames)
             );
         }
         s

@@ -377,3 +377,119 @@ pub fn rlds_export_summary(r: &crate::rlds::ExportReport, json: bool) -> Result<
     }
     Ok(s)
 }
+
+/// `act-data topics`: every bag of INPUT with its topics.
+pub fn topics(input: &Path, json: bool) -> Result<String> {
+    let mut all = Vec::new();
+    for path in crate::rosbag::bag_paths(input)? {
+        let bag = crate::rosbag::Bag::open(&path)?;
+        let topics = crate::rosbag::topics(&bag)?;
+        all.push((path, bag.storage, topics));
+    }
+    if json {
+        let v: Vec<serde_json::Value> = all
+            .iter()
+            .map(|(p, s, t)| json!({"bag": p, "storage": s, "topics": t}))
+            .collect();
+        return to_json_line(&v);
+    }
+    let mut s = String::new();
+    for (path, storage, topics) in &all {
+        let _ = writeln!(s, "{} ({storage})", path.display());
+        let _ = writeln!(
+            s,
+            "  {:<36} {:<34} {:>8} {:>9} {:>9}  header",
+            "topic", "type", "messages", "rate Hz", "span s"
+        );
+        for t in topics {
+            let _ = writeln!(
+                s,
+                "  {:<36} {:<34} {:>8} {:>9.2} {:>9.2}  {}{}",
+                t.topic,
+                t.msgtype,
+                t.messages,
+                t.rate_hz,
+                t.end_s - t.start_s,
+                if t.header { "yes" } else { "no" },
+                if t.supported {
+                    ""
+                } else {
+                    "  (cannot be mapped)"
+                }
+            );
+        }
+    }
+    Ok(s)
+}
+
+/// What `act-data convert --from rosbag` prints; the report also goes beside the dataset as
+/// `OUT.convert.json`.
+pub fn rosbag_import_summary(r: &crate::rosbag::ImportReport, json: bool) -> Result<String> {
+    let path = beside(&r.output, "convert.json");
+    crate::error::write_atomic(&path, pretty(r)?.as_bytes())?;
+    if json {
+        return to_json_line(r);
+    }
+    let mut s = format!(
+        "wrote {}: {} episodes, {} frames at {} fps, from {} bags\n",
+        r.output.display(),
+        r.episodes,
+        r.frames,
+        r.fps,
+        r.bags.len()
+    );
+    for m in &r.mapping {
+        let topic = match &m.field {
+            Some(f) => format!("{}.{f}", m.topic),
+            None => m.topic.clone(),
+        };
+        let stamp = match m.stamp {
+            crate::rosbag::TimeSource::Header => "header stamps",
+            crate::rosbag::TimeSource::Log => "log times",
+        };
+        let _ = writeln!(s, "  {topic:<40} -> {:<32} ({stamp})", m.feature);
+    }
+    for d in &r.dropped {
+        let _ = writeln!(
+            s,
+            "  dropped: episode {} ({}): {} had no message within {:.1} ms at {} frames ({})",
+            d.episode,
+            d.bag.display(),
+            d.topic,
+            r.max_gap_s * 1e3,
+            d.frames.len(),
+            crate::clock::runs_text(&d.frames)
+        );
+    }
+    for (b, why) in &r.skipped {
+        let _ = writeln!(s, "  skipped {}: {why}", b.display());
+    }
+    let _ = writeln!(s, "  report: {}", path.display());
+    Ok(s)
+}
+
+/// What `act-data convert --from numpy` prints.
+pub fn numpy_import_summary(r: &crate::numpy::ImportReport, json: bool) -> Result<String> {
+    if json {
+        return to_json_line(r);
+    }
+    let mut s = format!(
+        "wrote {}: {} episodes, {} frames at {} fps, from {} .npz files\n",
+        r.output.display(),
+        r.episodes,
+        r.frames,
+        r.fps,
+        r.files.len()
+    );
+    for (a, f) in &r.mapping {
+        let _ = writeln!(s, "  {a:<40} -> {f}");
+    }
+    if !r.skipped.is_empty() {
+        let _ = writeln!(
+            s,
+            "  not imported: {} (--map ARRAY=FEATURE imports one)",
+            r.skipped.join(", ")
+        );
+    }
+    Ok(s)
+}

@@ -30,6 +30,14 @@ pub enum DataError {
     Video { path: PathBuf, message: String },
     #[error("{path}: image: {message}")]
     Image { path: PathBuf, message: String },
+    /// A recording (ROS bag, MCAP) that cannot be parsed at some byte offset or record.
+    #[error("{path}: {at}: {message}")]
+    Record {
+        path: PathBuf,
+        /// Where: `byte N`, `record N`, `message N`.
+        at: String,
+        message: String,
+    },
     #[error("{0}")]
     Invalid(String),
 }
@@ -52,6 +60,18 @@ impl DataError {
         Self::Field {
             path: path.into(),
             field: field.into(),
+            message: message.into(),
+        }
+    }
+
+    pub fn record(
+        path: impl Into<PathBuf>,
+        at: impl Into<String>,
+        message: impl Into<String>,
+    ) -> Self {
+        Self::Record {
+            path: path.into(),
+            at: at.into(),
             message: message.into(),
         }
     }

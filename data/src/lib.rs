@@ -13,6 +13,8 @@
 //!   episodes into a new dataset; `aloha` (feature `hdf5`) imports ALOHA HDF5 episodes; [`card`]
 //!   writes the dataset card; [`validate`] judges the normalized actions.
 //! - [`rlds`] converts RLDS (TFDS TFRecord) datasets to LeRobot and back.
+//! - [`rosbag`] converts ROS 1 and ROS 2 bags (sqlite3, MCAP) to LeRobot, putting the topics on
+//!   one clock with [`clock`]; [`numpy`] imports `.npz` episodes.
 
 #[cfg(feature = "hdf5")]
 pub mod aloha;
@@ -22,14 +24,17 @@ pub mod cache;
 pub mod card;
 pub mod chunk;
 pub mod cli;
+pub mod clock;
 pub mod dataset;
 pub mod dataset_stats;
 pub mod error;
 pub mod info;
+pub mod numpy;
 pub mod plot;
 pub mod progress;
 pub mod repair;
 pub mod rlds;
+pub mod rosbag;
 pub mod sample;
 pub mod stats;
 pub mod synthetic;

@@ -176,6 +176,34 @@ pub fn encode_frames(
     Ok(())
 }
 
+/// An encoded frame as packed RGB24 with its `(height, width)`. JPEG goes through jpeg-decoder:
+/// on the test fixture it is 0.13 levels from TensorFlow's accurate IDCT on average (3 at most),
+/// the image crate's decoder 0.39 (4). TFDS itself decodes with TensorFlow's default fast IDCT,
+/// 2.5 levels from either on average: a JPEG has no one decoded image.
+pub fn decode_rgb(b: &[u8]) -> Result<((usize, usize), Vec<u8>), String> {
+    if b.starts_with(&[0xff, 0xd8]) {
+        let mut d = jpeg_decoder::Decoder::new(b);
+        let pixels = d.decode().map_err(|e| format!("JPEG: {e}"))?;
+        let info = d.info().ok_or("JPEG: no frame header")?;
+        let size = (usize::from(info.height), usize::from(info.width));
+        let rgb = match info.pixel_format {
+            jpeg_decoder::PixelFormat::RGB24 => pixels,
+            jpeg_decoder::PixelFormat::L8 => pixels.iter().flat_map(|&v| [v, v, v]).collect(),
+            other => {
+                return Err(format!(
+                    "JPEG pixel format {other:?}: expected RGB or grayscale"
+                ));
+            }
+        };
+        return Ok((size, rgb));
+    }
+    let img = image::load_from_memory(b)
+        .map_err(|e| e.to_string())?
+        .into_rgb8();
+    let size = (img.height() as usize, img.width() as usize);
+    Ok((size, img.into_raw()))
+}
+
 /// Decodes an encoded image (PNG, JPEG) into packed RGB24 of the expected size.
 pub fn decode_image(bytes: &[u8], what: &Path) -> Result<(usize, usize, Vec<u8>)> {
     let img = image::load_from_memory(bytes).map_err(|e| DataError::Image {

@@ -132,6 +132,7 @@ pub struct DatasetWriter {
     numeric_all: BTreeMap<String, Vec<f32>>,
     bookkeeping: BTreeMap<&'static str, Vec<f32>>,
     camera_stats: BTreeMap<String, CameraStats>,
+    source_gaps: Vec<crate::audit::SourceGap>,
 }
 
 /// The episode table's columns for one episode, before they become parquet.
@@ -239,6 +240,7 @@ impl DatasetWriter {
             numeric_all: BTreeMap::new(),
             bookkeeping: BTreeMap::new(),
             camera_stats: BTreeMap::new(),
+            source_gaps: Vec::new(),
         })
     }
 
@@ -335,6 +337,17 @@ impl DatasetWriter {
             }
         }
         Ok(())
+    }
+
+    /// Frames a source stream had no sample for (an importer that resampled streams onto the
+    /// dataset's clock): the card's temporal audit lists them.
+    pub fn add_source_gaps(&mut self, gaps: Vec<crate::audit::SourceGap>) {
+        self.source_gaps.extend(gaps);
+    }
+
+    /// Replaces the card's processing notes (an importer knows them only once every episode is in).
+    pub fn set_notes(&mut self, notes: Vec<String>) {
+        self.config.notes = notes;
     }
 
     /// Adds one episode: its rows go to the current data file, its frames to the current video
@@ -672,7 +685,9 @@ impl DatasetWriter {
             expected_fps: self.config.fps,
             expected_frames: None,
         };
-        crate::audit::audit_timestamps(&episodes, &cfg)
+        let mut report = crate::audit::audit_timestamps(&episodes, &cfg);
+        report.source_gaps = self.source_gaps.clone();
+        report
     }
 
     fn global_stats(&self) -> DatasetStats {

@@ -106,6 +106,17 @@ enum Command {
         #[arg(long, requires = "fix")]
         resample: Option<f64>,
     },
+    /// Each topic of a ROS bag: its type, message count, mean rate, time span and whether it
+    /// carries a header stamp, to choose the `--map`s of `convert --from rosbag`.
+    ///
+    /// INPUT is a ROS 1 .bag file, a rosbag2 directory (metadata.yaml; sqlite3 or MCAP), an
+    /// .mcap file, or a directory of those (each listed).
+    Topics {
+        input: PathBuf,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Convert episodes from another format into a LeRobot v3.0 dataset.
     ///
     /// aloha-hdf5: a folder of episode_N.hdf5 files. rlds: a TFDS dataset directory
@@ -113,6 +124,20 @@ enum Command {
     /// steps/observation/state becomes observation.state, every image under steps/observation/
     /// observation.images.<name>, steps/action action, and steps/language_instruction the task;
     /// --map changes that.
+    ///
+    /// rosbag: one bag (a ROS 1 .bag, a rosbag2 directory, an .mcap file) or a directory of
+    /// them, one episode each in name order. Only the --map'ped topics are read; each message's
+    /// time is its header stamp where the type has one (else the log time), and the topics are
+    /// resampled onto a uniform --fps grid from the latest first message to the earliest last
+    /// one: numbers interpolated linearly, cameras the nearest frame. A tick with no message of
+    /// a topic within --max-gap is reported as a dropped frame.
+    ///
+    /// numpy: a folder of .npz files, one episode each, arrays named by LeRobot feature
+    /// (observation.state, action, observation.images.NAME as uint8 [T, H, W, 3]) or renamed
+    /// with --map ARRAY=FEATURE.
+    #[command(
+        after_help = "Examples:\n  act-data topics run_01.bag\n  act-data convert --from rosbag bags/ out --fps 30 \\\n    --map /joint_states=observation.state --map /joint_states.velocity=observation.velocity \\\n    --map /leader/joint_states=action --map /cam/image_raw/compressed=observation.images.top"
+    )]
     Convert {
         /// Source format.
         #[arg(long = "from", value_enum)]
@@ -123,6 +148,7 @@ enum Command {
         output: PathBuf,
         /// Frames per second. aloha-hdf5: default the files' control_freq, else 50. rlds (which
         /// has no timestamps): default `fps` in the dataset's metadata.json, else required.
+        /// rosbag and numpy: required (rosbag: the grid the topics are resampled onto).
         #[arg(long)]
         fps: Option<f64>,
         /// Task description stored with every frame (rlds: for episodes without a
@@ -139,9 +165,26 @@ enum Command {
         /// rlds: STEP_KEY=FEATURE, e.g. `observation/joint_pos=observation.state`,
         /// `observation/wrist_rgb=observation.images.wrist`, `natural_language_instruction=task`.
         /// Several keys to one feature are concatenated in order (`action/world_vector=action
-        /// action/gripper=action`); `KEY=` drops a default. Repeatable.
-        #[arg(long = "map", value_name = "KEY=FEATURE", value_parser = parse_map)]
-        maps: Vec<(String, String)>,
+        /// action/gripper=action`); `KEY=` drops a default.
+        /// rosbag: TOPIC[.FIELD]=FEATURE, e.g. `/joint_states=observation.state`,
+        /// `/joint_states.velocity=observation.velocity`, `/cam/image_raw=observation.images.top`.
+        /// Fields: JointState position (default), velocity, effort; the arrays' data; PoseStamped
+        /// pose (default), position, orientation; TwistStamped twist (default), linear, angular.
+        /// Several topics to one feature are concatenated in order.
+        /// numpy: ARRAY=FEATURE. Repeatable.
+        #[arg(long = "map", value_name = "KEY=FEATURE")]
+        maps: Vec<String>,
+        /// rosbag: where a message's time comes from: its header stamp (where the type has one,
+        /// else the log time), or the time the bag logged it.
+        #[arg(long, value_enum, default_value = "header")]
+        time: TimeArg,
+        /// rosbag: seconds without a message of a topic around a tick that make it a dropped
+        /// frame (default: 2 periods of --fps).
+        #[arg(long)]
+        max_gap: Option<f64>,
+        /// rosbag: skip a bag that cannot be converted (with a warning) instead of stopping.
+        #[arg(long)]
+        skip_bad: bool,
         /// Print the report as JSON.
         #[arg(long)]
         json: bool,
@@ -200,6 +243,18 @@ enum SourceFormat {
     AlohaHdf5,
     /// RLDS as TFDS writes it (Open X-Embodiment, RT-X, Octo).
     Rlds,
+    /// ROS 1 bags, rosbag2 (sqlite3 or MCAP) and MCAP files.
+    Rosbag,
+    /// NumPy .npz files, one an episode.
+    Numpy,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum TimeArg {
+    /// header.stamp where the type has a header, else the log time.
+    Header,
+    /// The time the bag logged each message.
+    Log,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -214,10 +269,6 @@ enum ImageFormatArg {
     Png,
     /// Smaller; within the codec's error.
     Jpeg,
-}
-
-fn parse_map(s: &str) -> Result<(String, String), String> {
-    act_data::rlds::parse_map(s)
 }
 
 fn main() -> ExitCode {
@@ -358,12 +409,20 @@ fn run(args: Args) -> Result<ExitCode> {
             split,
             maps,
             json,
+            time,
+            max_gap,
+            skip_bad,
         } => match from {
             SourceFormat::AlohaHdf5 => {
                 let task = task.unwrap_or_else(|| "ALOHA task".into());
                 print!("{}", cli::convert_aloha(&input, &output, fps, task, png)?);
             }
             SourceFormat::Rlds => {
+                let maps = maps
+                    .iter()
+                    .map(|m| act_data::rlds::parse_map(m))
+                    .collect::<std::result::Result<Vec<_>, String>>()
+                    .map_err(anyhow::Error::msg)?;
                 let cfg = act_data::rlds::ImportConfig {
                     fps,
                     split,
@@ -378,7 +437,53 @@ fn run(args: Args) -> Result<ExitCode> {
                 let report = act_data::rlds::import(&input, &output, &cfg)?;
                 print!("{}", cli::rlds_import_summary(&report, json)?);
             }
+            SourceFormat::Rosbag => {
+                let fps = fps.context("--from rosbag needs --fps: the rate to resample onto")?;
+                let maps = maps
+                    .iter()
+                    .map(|m| act_data::rosbag::parse_map(m))
+                    .collect::<std::result::Result<Vec<_>, String>>()
+                    .map_err(anyhow::Error::msg)?;
+                if maps.is_empty() {
+                    print!("{}", cli::topics(&input, false)?);
+                    eprintln!(
+                        "nothing to convert: map the topics above with --map TOPIC[.FIELD]=FEATURE, \
+                         e.g. --map /joint_states=observation.state --map /cmd=action \
+                         --map /cam/image_raw=observation.images.top"
+                    );
+                    return Ok(ExitCode::from(2));
+                }
+                let mut cfg = act_data::rosbag::ImportConfig::new(fps, maps);
+                cfg.task = task;
+                cfg.time = match time {
+                    TimeArg::Header => act_data::rosbag::TimeSource::Header,
+                    TimeArg::Log => act_data::rosbag::TimeSource::Log,
+                };
+                cfg.max_gap = max_gap;
+                cfg.skip_bad = skip_bad;
+                if png {
+                    cfg.image_storage = act_data::writer::ImageStorage::Png;
+                }
+                let report = act_data::rosbag::import(&input, &output, &cfg)?;
+                print!("{}", cli::rosbag_import_summary(&report, json)?);
+            }
+            SourceFormat::Numpy => {
+                let fps = fps.context("--from numpy needs --fps")?;
+                let maps = maps
+                    .iter()
+                    .map(|m| act_data::numpy::parse_map(m))
+                    .collect::<std::result::Result<Vec<_>, String>>()
+                    .map_err(anyhow::Error::msg)?;
+                let mut cfg = act_data::numpy::ImportConfig::new(fps, maps);
+                cfg.task = task;
+                if png {
+                    cfg.image_storage = act_data::writer::ImageStorage::Png;
+                }
+                let report = act_data::numpy::import(&input, &output, &cfg)?;
+                print!("{}", cli::numpy_import_summary(&report, json)?);
+            }
         },
+        Command::Topics { input, json } => print!("{}", cli::topics(&input, json)?),
         Command::Export {
             to: TargetFormat::Rlds,
             dataset,
