@@ -244,3 +244,55 @@ fn skip_bad_leaves_the_broken_bag_out() {
     assert_eq!(r.skipped.len(), 1);
     assert!(r.skipped[0].0.ends_with("b.bag"));
 }
+
+/// NumPy episodes (tests/interop/make_numpy_fixtures.py): stored and deflated `.npz`, a Fortran-
+/// order array, a rename, an int16 column, an array that is not a feature.
+#[test]
+fn numpy_episodes_import_with_their_values() {
+    use act_data::numpy;
+    let tmp = tempfile::tempdir().unwrap();
+    let mut cfg = numpy::ImportConfig::new(
+        10.0,
+        vec![numpy::parse_map("qpos=observation.state").unwrap()],
+    );
+    cfg.image_storage = ImageStorage::Png;
+    let out = tmp.path().join("out");
+    let r = numpy::import(&fixtures().join("numpy/episodes"), &out, &cfg).unwrap();
+    assert_eq!((r.episodes, r.frames), (2, 16));
+    assert_eq!(r.skipped, vec!["notes".to_string()]);
+    let exp = load_expected_flat("numpy/expected.safetensors");
+    let ds = LeRobotDataset::open(&out).unwrap();
+    let frames = DirectFrames::new(&ds, None);
+    for (e, ep) in ds.episodes.iter().enumerate() {
+        let rows = || ep.dataset_from_index..ep.dataset_to_index;
+        for key in ["observation.state", "action", "observation.gripper"] {
+            let Expected::F32(_, want) = &exp[&format!("{e}/{key}")] else {
+                panic!()
+            };
+            let got: Vec<f32> = rows()
+                .flat_map(|i| ds.numeric[key].row(i).to_vec())
+                .collect();
+            assert_eq!(&got, want, "episode {e} {key}");
+        }
+        let Expected::U8(_, want) = &exp[&format!("{e}/observation.images.top")] else {
+            panic!()
+        };
+        let got: Vec<u8> = rows()
+            .flat_map(|i| {
+                frames
+                    .frame("observation.images.top", i)
+                    .unwrap()
+                    .into_owned()
+            })
+            .collect();
+        assert_eq!(&got, want, "episode {e} camera");
+    }
+    let e = numpy::import(&fixtures().join("numpy/bad"), &tmp.path().join("bad"), &cfg)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("episode_0.npz") && e.contains("`action`") && e.contains("row 3, column 1"),
+        "{e}"
+    );
+    assert!(!tmp.path().join("bad").exists());
+}
