@@ -261,3 +261,74 @@ fn rlds_convert_and_export_through_the_command() {
         "{err}"
     );
 }
+
+#[test]
+fn topics_and_rosbag_convert_through_the_command() {
+    let bag = fixture("rosbag/ros2_sqlite3/ep_000");
+    let out = act_data(&["topics", bag.to_str().unwrap(), "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let topics = v[0]["topics"].as_array().unwrap();
+    let js = topics
+        .iter()
+        .find(|t| t["topic"] == "/joint_states")
+        .unwrap();
+    assert_eq!(js["msgtype"], "sensor_msgs/msg/JointState");
+    assert_eq!(
+        (js["messages"].as_u64(), js["header"].as_bool()),
+        (Some(51), Some(true))
+    );
+    assert!((js["rate_hz"].as_f64().unwrap() - 50.0).abs() < 0.5);
+    let status = topics.iter().find(|t| t["topic"] == "/status").unwrap();
+    assert_eq!(
+        (status["header"].as_bool(), status["supported"].as_bool()),
+        (Some(false), Some(false))
+    );
+
+    // No --map: the topics, what to map, and no dataset.
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = tmp.path().join("ds");
+    let args = [
+        "convert",
+        "--from",
+        "rosbag",
+        bag.to_str().unwrap(),
+        ds.to_str().unwrap(),
+        "--fps",
+        "50",
+    ];
+    let out = act_data(&args);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("/joint_states"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--map TOPIC[.FIELD]=FEATURE"));
+    assert!(!ds.exists());
+
+    let mut args = args.to_vec();
+    args.extend([
+        "--map",
+        "/joint_states=observation.state",
+        "--map",
+        "/cmd=action",
+        "--json",
+    ]);
+    let out = act_data(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["episodes"], 1);
+    assert_eq!(r["mapping"][1]["stamp"], "log");
+    assert!(tmp.path().join("ds.convert.json").exists());
+    let info = act_data(&["info", ds.to_str().unwrap(), "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&info.stdout).unwrap();
+    assert_eq!(
+        v["features"]["observation.state"]["shape"],
+        serde_json::json!([3])
+    );
+}

@@ -74,19 +74,24 @@ fn compare(input: &str, r: &ImportReport, prefix: &str) {
                         .flat_map(|i| frames.frame(key, i).unwrap().into_owned())
                         .collect();
                     assert_eq!(got.len(), want.len(), "{input} episode {e} {key}");
-                    let worst = got
-                        .iter()
-                        .zip(want)
-                        .map(|(a, b)| a.abs_diff(*b))
-                        .max()
-                        .unwrap();
-                    // JPEG has no one decoded image (PIL's libjpeg against jpeg-decoder); the
-                    // frames differ by 8 levels from one to the next, so a wrong pick shows.
-                    let tolerance = if key.ends_with("jpeg") { 3 } else { 0 };
-                    assert!(
-                        worst <= tolerance,
-                        "{input} episode {e} {key}: off by {worst}"
-                    );
+                    let frame = want.len() / ep.length;
+                    for (k, (g, w)) in got.chunks(frame).zip(want.chunks(frame)).enumerate() {
+                        let diff: Vec<u8> = g.iter().zip(w).map(|(a, b)| a.abs_diff(*b)).collect();
+                        let mean = diff.iter().map(|&d| d as f64).sum::<f64>() / frame as f64;
+                        let max = diff.iter().copied().max().unwrap_or(0);
+                        // JPEG has no one decoded image (PIL's libjpeg-turbo against zune-jpeg):
+                        // a few levels here and there. A wrong pick is 8 levels off in red
+                        // everywhere (mean 2.7).
+                        let ok = if key.ends_with("jpeg") {
+                            mean <= 1.0 && max <= 6
+                        } else {
+                            max == 0
+                        };
+                        assert!(
+                            ok,
+                            "{input} episode {e} {key} frame {k}: mean {mean:.2}, max {max}"
+                        );
+                    }
                 }
                 other => panic!("{key}: {other:?}"),
             }

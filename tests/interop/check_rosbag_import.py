@@ -15,7 +15,7 @@ package with the values tests/interop/make_rosbag_fixtures.py computed from the 
     done
     /tmp/lerobot-venv/bin/python tests/interop/check_rosbag_import.py tests/fixtures/rosbag/expected.safetensors /tmp/rosbag-check/*
 
-Numbers must match to 1e-6; PNG frames exactly (JPEG-sent ones within 3 levels: a JPEG has no one
+Numbers must match to 1e-6; PNG frames exactly (JPEG-sent ones within a mean of 1 level: a JPEG has no one
 decoded image). Video frames only load with their shape and within 16 levels on average: the
 fixtures' 8x6 frames of sharp gradients are AV1's worst case (about 9 levels at crf 30), so the
 PNG datasets are the ones that check which frame each tick took.
@@ -49,8 +49,8 @@ def check(root: Path, expected: dict) -> None:
                     got = np.round(got.transpose(1, 2, 0) * 255).astype(np.int16)
                     diff = np.abs(got - want[k].astype(np.int16))
                     if ds.meta.features[key]["dtype"] == "image":
-                        limit = 3 if key.endswith("jpeg") else 0
-                        assert diff.max() <= limit, f"{root.name}[{i}] {key}: PNG frame off by {diff.max()}"
+                        ok = diff.mean() <= 1.0 and diff.max() <= 6 if key.endswith("jpeg") else diff.max() == 0
+                        assert ok, f"{root.name}[{i}] {key}: PNG frame off by {diff.mean():.2f} (max {diff.max()})"
                     else:
                         worst = max(worst, float(diff.mean()))
                         assert diff.mean() < 16.0, f"{root.name}[{i}] {key}: mean abs {diff.mean()}"

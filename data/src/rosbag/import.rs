@@ -135,14 +135,18 @@ struct Stream {
     raw: Vec<Vec<u8>>,
 }
 
-/// A bag converted in memory.
-struct Episode {
-    numeric: BTreeMap<String, (Vec<f32>, usize, Option<Vec<String>>)>,
-    images: BTreeMap<String, (usize, usize, Vec<u8>)>,
-    len: usize,
-    dropped: Vec<(String, Vec<usize>)>,
-    mapping: Vec<MapReport>,
-    storage: Storage,
+/// One bag on the dataset's clock, in memory: what becomes one episode.
+pub struct Episode {
+    /// Numeric features: `len` rows of `dim`, with the names of the values where known.
+    pub numeric: BTreeMap<String, (Vec<f32>, usize, Option<Vec<String>>)>,
+    /// Cameras: `(height, width, RGB24 frames)`.
+    pub images: BTreeMap<String, (usize, usize, Vec<u8>)>,
+    /// Ticks of the grid.
+    pub len: usize,
+    /// Topics with the ticks where they had no message within the gap.
+    pub dropped: Vec<(String, Vec<usize>)>,
+    pub mapping: Vec<MapReport>,
+    pub storage: Storage,
 }
 
 /// What a mapped topic is in one bag.
@@ -332,6 +336,14 @@ fn read_streams(bag: &Bag, sources: &[Source<'_>], time: TimeSource) -> Result<V
                 s.map.topic
             )));
         }
+        // A driver that never fills in the header leaves every stamp at zero.
+        if time == TimeSource::Header && s.kind.has_header() && st.times.iter().all(|&t| t == 0) {
+            return Err(DataError::Invalid(format!(
+                "{}: {}: every header stamp is zero (the publisher does not stamp its messages); convert with --time log",
+                bag.path.display(),
+                s.map.topic
+            )));
+        }
     }
     // Sort by time: stamps need not arrive in order.
     for st in &mut streams {
@@ -359,68 +371,66 @@ fn read_streams(bag: &Bag, sources: &[Source<'_>], time: TimeSource) -> Result<V
     Ok(streams)
 }
 
-/// The camera frames at `picks`, decoded on every core.
+/// The camera frames at `picks`, decoded on every core straight into one buffer.
 fn decode_frames(
     bag: &Path,
     s: &Source<'_>,
     raw: &[Vec<u8>],
     picks: &[usize],
 ) -> Result<(usize, usize, Vec<u8>)> {
-    let threads = std::thread::available_parallelism()
-        .map_or(1, |n| n.get())
-        .min(picks.len().max(1));
-    let per = picks.len().div_ceil(threads);
-    let parts: Vec<Result<Vec<(usize, usize, Vec<u8>)>>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = picks
-            .chunks(per.max(1))
-            .map(|chunk| {
-                scope.spawn(move || {
-                    chunk
-                        .iter()
-                        .map(|&i| {
-                            msg::image(s.kind, &raw[i], s.serialization).map_err(|e| {
-                                DataError::record(bag, format!("{} message {i}", s.map.topic), e)
-                            })
-                        })
-                        .collect()
+    let decode = |i: usize| {
+        msg::image(s.kind, &raw[i], s.serialization)
+            .map_err(|e| DataError::record(bag, format!("{} message {i}", s.map.topic), e))
+    };
+    let Some(&first) = picks.first() else {
+        return Ok((0, 0, Vec::new()));
+    };
+    let (h, w, px) = decode(first)?;
+    let size = px.len();
+    let mut out = vec![0u8; size * picks.len()];
+    out[..size].copy_from_slice(&px);
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let per = picks.len().div_ceil(threads).max(1);
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = out
+            .chunks_mut(size * per)
+            .zip(picks.chunks(per))
+            .enumerate()
+            .map(|(c, (slots, picks))| {
+                let decode = &decode;
+                scope.spawn(move || -> Result<()> {
+                    for (k, (slot, &i)) in slots.chunks_mut(size).zip(picks).enumerate() {
+                        if c == 0 && k == 0 {
+                            continue; // decoded above
+                        }
+                        let (fh, fw, px) = decode(i)?;
+                        if (fh, fw) != (h, w) {
+                            return Err(DataError::record(
+                                bag,
+                                format!("{} message {i}", s.map.topic),
+                                format!(
+                                    "a {fw}x{fh} frame; the camera's first frame is {w}x{h}: its size must not change"
+                                ),
+                            ));
+                        }
+                        slot.copy_from_slice(&px);
+                    }
+                    Ok(())
                 })
             })
             .collect();
-        handles
-            .into_iter()
-            .map(|h| {
-                h.join()
-                    .unwrap_or_else(|_| Err(DataError::Invalid("a decoder thread panicked".into())))
-            })
-            .collect()
-    });
-    let mut size = None;
-    let mut out = Vec::new();
-    for (k, (h, w, rgb)) in parts
-        .into_iter()
-        .collect::<Result<Vec<_>>>()?
-        .into_iter()
-        .flatten()
-        .enumerate()
-    {
-        match size {
-            None => size = Some((h, w)),
-            Some(hw) if hw != (h, w) => {
-                return Err(DataError::record(
-                    bag,
-                    format!("{} message {}", s.map.topic, picks[k]),
-                    format!(
-                        "a {w}x{h} frame; the camera's first frame is {}x{}: its size must not change",
-                        hw.1, hw.0
-                    ),
-                ));
-            }
-            _ => {}
-        }
-        out.extend_from_slice(&rgb);
-    }
-    let (h, w) = size.unwrap_or((0, 0));
+        handles.into_iter().try_for_each(|h| {
+            h.join()
+                .unwrap_or_else(|_| Err(DataError::Invalid("a decoder thread panicked".into())))
+        })
+    })?;
     Ok((h, w, out))
+}
+
+/// Reads one bag and puts its mapped topics on the `cfg.fps` clock, without writing anything.
+pub fn read_episode(path: &Path, cfg: &ImportConfig) -> Result<Episode> {
+    let max_gap = (cfg.max_gap.unwrap_or(2.0 / cfg.fps) * 1e9).round() as i64;
+    convert_bag(path, cfg, max_gap)
 }
 
 fn convert_bag(path: &Path, cfg: &ImportConfig, max_gap: i64) -> Result<Episode> {

@@ -18,7 +18,8 @@ use serde::Serialize;
 use crate::error::{DataError, Result};
 
 pub use import::{
-    DroppedFrames, ImportConfig, ImportReport, MapReport, TimeSource, TopicMap, import, parse_map,
+    DroppedFrames, Episode, ImportConfig, ImportReport, MapReport, TimeSource, TopicMap, import,
+    parse_map, read_episode,
 };
 
 /// How a connection's messages are serialized.
