@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # A tour of act-data on the bundled fixtures: inspect, check and sample the LeRobot datasets,
-# import the bundled ALOHA HDF5 episodes and audit them, leaving the results in out/data-tour/.
+# import the bundled ALOHA HDF5 episodes and audit them, list and convert the bundled ROS bags,
+# leaving the results in out/data-tour/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-system.sh
@@ -20,5 +21,11 @@ set -x
 rm -rf "$out/aloha" "$out/aloha.audit.json"
 "$bin" convert --from aloha-hdf5 tests/fixtures/aloha_hdf5 "$out/aloha" --task "transfer the cube"
 "$bin" audit "$out/aloha"
+"$bin" topics tests/fixtures/rosbag/ros1/ep_001.bag
+rm -rf "$out/rosbag" "$out/rosbag.convert.json"
+"$bin" convert --from rosbag tests/fixtures/rosbag/ros2_mcap "$out/rosbag" --fps 50 --task "wave" \
+  --map /joint_states=observation.state --map /joint_states.velocity=observation.velocity \
+  --map /cmd=action --map /wrist/jpeg=observation.images.wrist
+"$bin" info "$out/rosbag"
 set +x
 echo "data tour done: results in $out/"

@@ -1,13 +1,17 @@
 //! ROS bag conversion throughput on a recording like a real teleoperation bag: two JPEG cameras
 //! at 480x640 and 30 Hz, joint states at 100 Hz and commands at 50 Hz
-//! (tests/interop/make_rosbag_bench.py writes one). Three stages, medians of the runs, in frames
-//! per second (a frame: one tick of the 30 fps grid, two camera images):
+//! (tests/interop/make_rosbag_bench.py writes one). Three stages in frames per second (a frame:
+//! one tick of the 30 fps grid, two camera images); the first two are medians of RUNS, the last
+//! (bound by the AV1 encoder) runs once:
 //! - read: every message of the mapped topics out of the storage (decompressed, not decoded);
 //! - read + decode: the episode on the clock in memory, JPEGs decoded ([`read_episode`]);
 //! - end to end: the LeRobot dataset written, cameras encoded to AV1 video ([`import`]).
 //!
-//!     python tests/interop/make_rosbag_bench.py /tmp/bench_mcap --minutes 2
-//!     cargo bench -p act-data --bench rosbag -- /tmp/bench_mcap [RUNS]
+//! ```text
+//! python tests/interop/make_rosbag_bench.py /tmp/bench_mcap --minutes 2
+//! cargo bench -p act-data --bench rosbag --profile dev -- /tmp/bench_mcap [RUNS]
+//! tests/interop/time_rosbags_read.py /tmp/bench_mcap     # the rosbags + Pillow reference
+//! ```
 
 use std::path::Path;
 use std::time::Instant;
@@ -67,15 +71,14 @@ fn main() -> anyhow::Result<()> {
         decode.push(t.elapsed().as_secs_f64());
         frames = ep.len;
         drop(ep);
-
-        let tmp = tempfile::tempdir()?;
-        let t = Instant::now();
-        import(path, &tmp.path().join("out"), &cfg)?;
-        full.push(t.elapsed().as_secs_f64());
     }
+    let tmp = tempfile::tempdir()?;
+    let t = Instant::now();
+    import(path, &tmp.path().join("out"), &cfg)?;
+    full.push(t.elapsed().as_secs_f64());
     let (r, d, f) = (median(read), median(decode), median(full));
     println!(
-        "{}: {frames} frames at 30 fps (2 cameras 480x640 JPEG), {:.0} MB of mapped messages; medians of {runs}",
+        "{}: {frames} frames at 30 fps (2 cameras 480x640 JPEG), {:.0} MB of mapped messages; read medians of {runs}",
         path.display(),
         bytes as f64 / 1e6
     );

@@ -15,7 +15,7 @@
 pub fn grid(spans: &[(i64, i64)], fps: f64) -> Option<Vec<i64>> {
     let start = spans.iter().map(|s| s.0).max()?;
     let end = spans.iter().map(|s| s.1).min()?;
-    if end < start || !(fps > 0.0) {
+    if end < start || fps.is_nan() || fps <= 0.0 {
         return None;
     }
     let period = 1e9 / fps;

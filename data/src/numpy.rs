@@ -276,11 +276,15 @@ fn npz_files(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(files)
 }
 
+/// One file's arrays under their feature names, what was renamed, and what was left out.
+struct NpzEpisode {
+    arrays: BTreeMap<String, Array>,
+    mapping: Vec<(String, String)>,
+    skipped: Vec<String>,
+}
+
 /// One file's arrays under their feature names, checked.
-fn episode(
-    path: &Path,
-    maps: &[(String, String)],
-) -> Result<(BTreeMap<String, Array>, Vec<(String, String)>, Vec<String>)> {
+fn episode(path: &Path, maps: &[(String, String)]) -> Result<NpzEpisode> {
     let arrays = read_npz(path)?;
     for (a, _) in maps {
         if !arrays.contains_key(a) {
@@ -354,7 +358,11 @@ fn episode(
             lens.join(", ")
         )));
     }
-    Ok((out, mapping, skipped))
+    Ok(NpzEpisode {
+        arrays: out,
+        mapping,
+        skipped,
+    })
 }
 
 fn feature_of(name: &str, a: &Array) -> Feature {
@@ -392,7 +400,11 @@ pub fn import(dir: &Path, out: &Path, cfg: &ImportConfig) -> Result<ImportReport
     };
     for path in &files {
         bar.inc(1);
-        let (arrays, mapping, skipped) = episode(path, &cfg.maps)?;
+        let NpzEpisode {
+            arrays,
+            mapping,
+            skipped,
+        } = episode(path, &cfg.maps)?;
         let (w, features) = match &mut writer {
             Some(w) => w,
             None => {

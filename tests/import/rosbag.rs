@@ -301,3 +301,69 @@ fn numpy_episodes_import_with_their_values() {
     );
     assert!(!tmp.path().join("bad").exists());
 }
+
+/// Deterministic noise for the mutations.
+struct Lcg(u64);
+
+impl Lcg {
+    fn next(&mut self, n: usize) -> usize {
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((self.0 >> 33) as usize) % n.max(1)
+    }
+}
+
+/// Seeded mutations of real bags (bit flips, bytes overwritten, lengths inflated to 0xFFFFFFFF,
+/// truncation) through the whole read path: each gives a result or an error, never a panic.
+#[test]
+fn mutated_bags_give_errors_not_panics() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = config(&MAPS);
+    let mut rng = Lcg(29);
+    let mut errors = 0;
+    let mut total = 0;
+    for (input, ext) in [
+        ("ros1/ep_000.bag", "bag"),
+        ("ros1_compressed/ep_000.bag", "bag"),
+        ("ros1_compressed/ep_001.bag", "bag"),
+        ("mcap/ep_000.mcap", "mcap"),
+        ("mcap/ep_001.mcap", "mcap"),
+    ] {
+        let original = std::fs::read(fixtures().join("rosbag").join(input)).unwrap();
+        for k in 0..150 {
+            let mut b = original.clone();
+            match k % 4 {
+                0 => (0..1 + rng.next(8)).for_each(|_| {
+                    let i = rng.next(b.len());
+                    b[i] ^= 1 << rng.next(8);
+                }),
+                1 => {
+                    let i = rng.next(b.len() - 4);
+                    b[i..i + 4].copy_from_slice(&[0xff; 4]);
+                }
+                2 => {
+                    let i = rng.next(b.len());
+                    b[i] = rng.next(256) as u8;
+                }
+                _ => b.truncate(rng.next(b.len())),
+            }
+            let path = tmp.path().join(format!("m.{ext}"));
+            std::fs::write(&path, &b).unwrap();
+            let r = std::panic::catch_unwind(|| act_data::rosbag::read_episode(&path, &cfg));
+            match r {
+                // A decoder thread's panic comes back as an error that says so.
+                Ok(Err(e)) if e.to_string().contains("panicked") => {
+                    panic!("{input}, mutation {k}: {e}")
+                }
+                Ok(Err(_)) => errors += 1,
+                Ok(Ok(_)) => {}
+                Err(_) => panic!("{input}, mutation {k}: panicked"),
+            }
+            total += 1;
+        }
+    }
+    // Most mutations hit image bytes and still decode; the structural ones must be refused.
+    assert!(errors > total / 10, "{errors} of {total} refused");
+}

@@ -135,10 +135,12 @@ struct Stream {
     raw: Vec<Vec<u8>>,
 }
 
+/// Numeric features: `len` rows of `dim` values each, with their names where known.
+pub type Numbers = BTreeMap<String, (Vec<f32>, usize, Option<Vec<String>>)>;
+
 /// One bag on the dataset's clock, in memory: what becomes one episode.
 pub struct Episode {
-    /// Numeric features: `len` rows of `dim`, with the names of the values where known.
-    pub numeric: BTreeMap<String, (Vec<f32>, usize, Option<Vec<String>>)>,
+    pub numeric: Numbers,
     /// Cameras: `(height, width, RGB24 frames)`.
     pub images: BTreeMap<String, (usize, usize, Vec<u8>)>,
     /// Ticks of the grid.
@@ -600,6 +602,8 @@ pub fn import(input: &Path, out: &Path, cfg: &ImportConfig) -> Result<ImportRepo
             .unwrap_or_else(|| "ROS bag".into())
     });
     let bar = crate::progress::bar(bags.len() as u64, "bags", "converting");
+    // A long bag is one step of the bar: the ticks keep its stage on screen (and in a log).
+    bar.enable_steady_tick(std::time::Duration::from_secs(1));
     let mut writer: Option<(DatasetWriter, IndexMap<String, Feature>, PathBuf)> = None;
     let mut report = ImportReport {
         output: out.to_path_buf(),
@@ -615,7 +619,11 @@ pub fn import(input: &Path, out: &Path, cfg: &ImportConfig) -> Result<ImportRepo
     };
     let mut storages: Vec<Storage> = Vec::new();
     for path in &bags {
-        bar.inc(1);
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        bar.set_message(format!("{name}: reading and decoding"));
         let result = convert_bag(path, cfg, max_gap).and_then(|ep| {
             if let Some((_, features, first)) = &writer {
                 check_layout(&ep, features, first)
@@ -628,6 +636,7 @@ pub fn import(input: &Path, out: &Path, cfg: &ImportConfig) -> Result<ImportRepo
             Err(e) if cfg.skip_bad => {
                 bar.suspend(|| tracing::warn!("skipping {}: {e}", path.display()));
                 report.skipped.push((path.clone(), e.to_string()));
+                bar.inc(1);
                 continue;
             }
             Err(e) => return Err(e),
@@ -663,6 +672,7 @@ pub fn import(input: &Path, out: &Path, cfg: &ImportConfig) -> Result<ImportRepo
                 })
                 .collect(),
         );
+        bar.set_message(format!("{name}: writing {} frames", ep.len));
         w.add_episode(EpisodeData {
             tasks: vec![task.clone(); ep.len],
             numeric: ep
@@ -678,6 +688,7 @@ pub fn import(input: &Path, out: &Path, cfg: &ImportConfig) -> Result<ImportRepo
         report.frames += ep.len;
         report.bags.push(path.clone());
         storages.push(ep.storage);
+        bar.inc(1);
     }
     bar.finish_and_clear();
     let Some((mut w, _, _)) = writer else {

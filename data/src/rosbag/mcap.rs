@@ -7,7 +7,7 @@ use std::collections::HashMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
-use super::{Connection, Le, Serialization, map_file};
+use super::{Connection, Emit, Le, Serialization, map_file};
 use crate::error::{DataError, Result};
 
 pub const MAGIC: &[u8] = b"\x89MCAP0\r\n";
@@ -108,11 +108,7 @@ impl McapFile {
         })
     }
 
-    pub fn for_each(
-        &self,
-        ids: &[u32],
-        emit: &mut dyn FnMut(u32, i64, &[u8]) -> Result<()>,
-    ) -> Result<()> {
+    pub fn for_each(&self, ids: &[u32], emit: &mut Emit<'_>) -> Result<()> {
         let path = &self.path;
         let mut message = |at: String, body: &[u8]| -> Result<()> {
             let mut r = Le::new(body);

@@ -74,6 +74,10 @@ impl std::fmt::Display for Storage {
     }
 }
 
+/// What a storage reader calls with each message: the storage's connection id, the log time (ns)
+/// and the bytes.
+pub(crate) type Emit<'a> = dyn FnMut(u32, i64, &[u8]) -> Result<()> + 'a;
+
 /// One message: its connection, the recorder's log time (ns since the epoch) and its bytes.
 pub struct RawMessage<'a> {
     pub connection: &'a Connection,

@@ -346,10 +346,14 @@ pub fn image(kind: Kind, data: &[u8], serialization: Serialization) -> R<(usize,
             ));
         }
     };
-    if step < w * channels || pixels.len() < step * h.saturating_sub(1) + w * channels {
+    // The sizes come from the message: checked before they size anything.
+    let row = w * channels;
+    let need = step
+        .checked_mul(h.saturating_sub(1))
+        .and_then(|n| n.checked_add(row));
+    if step < row || need.is_none_or(|n| pixels.len() < n) {
         return Err(format!(
-            "{w}x{h} {encoding} with step {step} needs {} bytes, the message has {}",
-            step * h,
+            "{w}x{h} {encoding} with step {step} does not fit the {} bytes of the message",
             pixels.len()
         ));
     }

@@ -6,7 +6,7 @@ use std::collections::HashMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
-use super::{Connection, Le, Serialization, map_file};
+use super::{Connection, Emit, Le, Serialization, map_file};
 use crate::error::{DataError, Result};
 
 pub const MAGIC: &[u8] = b"#ROSBAG V2.0\n";
@@ -157,11 +157,7 @@ impl Ros1Bag {
         })
     }
 
-    pub fn for_each(
-        &self,
-        ids: &[u32],
-        emit: &mut dyn FnMut(u32, i64, &[u8]) -> Result<()>,
-    ) -> Result<()> {
+    pub fn for_each(&self, ids: &[u32], emit: &mut Emit<'_>) -> Result<()> {
         let body = &self.map[..self.index_pos];
         let mut first = true;
         for rec in records(&self.path, body, MAGIC.len(), "") {
@@ -193,7 +189,7 @@ impl Ros1Bag {
         rec: &Record<'_>,
         ids: &[u32],
         base: &str,
-        emit: &mut dyn FnMut(u32, i64, &[u8]) -> Result<()>,
+        emit: &mut Emit<'_>,
     ) -> Result<()> {
         let (Some(conn), Some(time)) = (rec.u32("conn"), rec.u64("time")) else {
             return Err(DataError::record(
@@ -213,7 +209,8 @@ impl Ros1Bag {
         let at = format!("chunk at byte {}", rec.at);
         let compression = rec.str("compression").unwrap_or("none");
         let size = rec.u32("size").unwrap_or(0) as usize;
-        let mut out = Vec::with_capacity(size.min(1 << 30));
+        // The declared size only sizes the first allocation, and only up to 256 MiB.
+        let mut out = Vec::with_capacity(size.min(1 << 28));
         let read = match compression {
             "none" => {
                 out.extend_from_slice(rec.data);

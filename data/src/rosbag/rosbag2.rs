@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 
 use super::mcap::McapFile;
-use super::{Connection, Serialization, Storage};
+use super::{Connection, Emit, Serialization, Storage};
 use crate::error::{DataError, Result};
 
 #[derive(Deserialize)]
@@ -30,10 +30,16 @@ enum File {
     Mcap(McapFile),
 }
 
+/// One file of the bag, with its path (for errors) and its own connection ids -> ours.
+struct SplitFile {
+    path: PathBuf,
+    file: File,
+    ids: Vec<(u32, u32)>,
+}
+
 pub struct Rosbag2 {
     storage: Storage,
-    /// Each split file with its path (for errors) and its ids -> our connection ids.
-    files: Vec<(PathBuf, File, Vec<(u32, u32)>)>,
+    files: Vec<SplitFile>,
     /// Each message compressed with zstd (`compression_mode: message`).
     message_zstd: bool,
     pub connections: Vec<Connection>,
@@ -130,7 +136,11 @@ impl Rosbag2 {
                 };
                 ids.push((c.id, global));
             }
-            files.push((stored, file, ids));
+            files.push(SplitFile {
+                path: stored,
+                file,
+                ids,
+            });
         }
         Ok(Rosbag2 {
             storage,
@@ -145,13 +155,14 @@ impl Rosbag2 {
         self.storage
     }
 
-    pub fn for_each(
-        &self,
-        ids: &[u32],
-        emit: &mut dyn FnMut(u32, i64, &[u8]) -> Result<()>,
-    ) -> Result<()> {
+    pub fn for_each(&self, ids: &[u32], emit: &mut Emit<'_>) -> Result<()> {
         let mut buf = Vec::new();
-        for (path, file, map) in &self.files {
+        for SplitFile {
+            path,
+            file,
+            ids: map,
+        } in &self.files
+        {
             let own: Vec<u32> = map
                 .iter()
                 .filter(|(_, g)| ids.contains(g))
