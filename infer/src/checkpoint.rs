@@ -21,6 +21,9 @@ fn read_json(path: &Path) -> Result<Value, InferError> {
 /// Camera input shapes (C, H, W) by key, in config order.
 pub type CameraShapes = Vec<(String, [usize; 3])>;
 
+/// The largest camera side a checkpoint may declare.
+pub const MAX_IMAGE_SIDE: usize = 8192;
+
 /// LeRobot's config.json as an [`ActConfig`], plus the camera shapes the policy expects.
 pub fn read_config(path: &Path) -> Result<(ActConfig, CameraShapes), InferError> {
     let v = read_json(path)?;
@@ -80,24 +83,46 @@ pub fn read_config(path: &Path) -> Result<(ActConfig, CameraShapes), InferError>
         action_dim,
     };
     let mut c = ActConfig::new(features);
-    let u = |k: &str, d: usize| v.get(k).and_then(Value::as_u64).map_or(d, |x| x as usize);
-    let b = |k: &str, d: bool| v.get(k).and_then(Value::as_bool).unwrap_or(d);
-    let f = |k: &str, d: f64| v.get(k).and_then(Value::as_f64).unwrap_or(d);
-    c.chunk_size = u("chunk_size", c.chunk_size);
-    c.n_action_steps = u("n_action_steps", c.n_action_steps);
-    c.dim_model = u("dim_model", c.dim_model);
-    c.n_heads = u("n_heads", c.n_heads);
-    c.dim_feedforward = u("dim_feedforward", c.dim_feedforward);
-    c.n_encoder_layers = u("n_encoder_layers", c.n_encoder_layers);
-    c.n_decoder_layers = u("n_decoder_layers", c.n_decoder_layers);
-    c.n_vae_encoder_layers = u("n_vae_encoder_layers", c.n_vae_encoder_layers);
-    c.latent_dim = u("latent_dim", c.latent_dim);
-    c.use_vae = b("use_vae", c.use_vae);
-    c.pre_norm = b("pre_norm", c.pre_norm);
-    c.replace_final_stride_with_dilation = b("replace_final_stride_with_dilation", false);
-    c.dropout = f("dropout", c.dropout);
-    c.kl_weight = f("kl_weight", c.kl_weight);
-    c.temporal_ensemble_coeff = v.get("temporal_ensemble_coeff").and_then(Value::as_f64);
+    // A key that is absent (or null) takes LeRobot's default; one of the wrong type is an error.
+    let get = |k: &str| v.get(k).filter(|x| !x.is_null());
+    let wrong =
+        |k: &str, x: &Value, want: &str| ckpt_err(path, format!("`{k}` = {x}: expected {want}"));
+    let u = |k: &str, d: usize| match get(k) {
+        None => Ok(d),
+        Some(x) => x
+            .as_u64()
+            .and_then(|n| usize::try_from(n).ok())
+            .ok_or_else(|| wrong(k, x, "a non-negative integer")),
+    };
+    let b = |k: &str, d: bool| match get(k) {
+        None => Ok(d),
+        Some(x) => x.as_bool().ok_or_else(|| wrong(k, x, "true or false")),
+    };
+    let f = |k: &str, d: f64| match get(k) {
+        None => Ok(d),
+        Some(x) => x.as_f64().ok_or_else(|| wrong(k, x, "a number")),
+    };
+    c.chunk_size = u("chunk_size", c.chunk_size)?;
+    c.n_action_steps = u("n_action_steps", c.n_action_steps)?;
+    c.dim_model = u("dim_model", c.dim_model)?;
+    c.n_heads = u("n_heads", c.n_heads)?;
+    c.dim_feedforward = u("dim_feedforward", c.dim_feedforward)?;
+    c.n_encoder_layers = u("n_encoder_layers", c.n_encoder_layers)?;
+    c.n_decoder_layers = u("n_decoder_layers", c.n_decoder_layers)?;
+    c.n_vae_encoder_layers = u("n_vae_encoder_layers", c.n_vae_encoder_layers)?;
+    c.latent_dim = u("latent_dim", c.latent_dim)?;
+    c.use_vae = b("use_vae", c.use_vae)?;
+    c.pre_norm = b("pre_norm", c.pre_norm)?;
+    c.replace_final_stride_with_dilation = b("replace_final_stride_with_dilation", false)?;
+    c.dropout = f("dropout", c.dropout)?;
+    c.kl_weight = f("kl_weight", c.kl_weight)?;
+    c.temporal_ensemble_coeff = match get("temporal_ensemble_coeff") {
+        None => None,
+        Some(x) => Some(
+            x.as_f64()
+                .ok_or_else(|| wrong("temporal_ensemble_coeff", x, "a number or null"))?,
+        ),
+    };
     c.feedforward_activation = match v
         .get("feedforward_activation")
         .and_then(Value::as_str)
@@ -114,7 +139,7 @@ pub fn read_config(path: &Path) -> Result<(ActConfig, CameraShapes), InferError>
             .map(|(t, mode)| Ok((t.clone(), parse_mode(mode.as_str().unwrap_or(""), path)?)))
             .collect::<Result<_, InferError>>()?;
     }
-    if u("n_obs_steps", 1) != 1 {
+    if u("n_obs_steps", 1)? != 1 {
         return Err(ckpt_err(path, "ACT supports n_obs_steps = 1 only"));
     }
     if let Some(bb) = v
@@ -127,7 +152,17 @@ pub fn read_config(path: &Path) -> Result<(ActConfig, CameraShapes), InferError>
             format!("vision_backbone `{bb}`: only resnet18 is supported"),
         ));
     }
-    c.validate()?;
+    c.validate().map_err(|e| ckpt_err(path, e.to_string()))?;
+    for (k, [ch, h, w]) in &cameras {
+        if *ch != 3 || !(1..=MAX_IMAGE_SIDE).contains(h) || !(1..=MAX_IMAGE_SIDE).contains(w) {
+            return Err(ckpt_err(
+                path,
+                format!(
+                    "`input_features.{k}.shape` = [{ch}, {h}, {w}]: expected [3, H, W] with H and W from 1 to {MAX_IMAGE_SIDE}"
+                ),
+            ));
+        }
+    }
     Ok((c, cameras))
 }
 

@@ -114,3 +114,65 @@ fn bench_profile_names_the_groups_and_the_isa() {
         "{err}"
     );
 }
+
+/// A checkpoint's config.json is user input: out-of-range or mistyped values are errors that
+/// name the file and the field (exit 1), never a panic inside burn (exit 101).
+#[test]
+fn hostile_config_values_are_errors_not_panics() {
+    let src = fixtures().join("policy_state");
+    let cases = [
+        (
+            "dropout",
+            serde_json::json!(9223372036854775808u64),
+            "`dropout` = 9223372036854776000",
+        ),
+        (
+            "dim_model",
+            serde_json::json!(-4),
+            "`dim_model` = -4: expected a non-negative integer",
+        ),
+        (
+            "n_heads",
+            serde_json::json!(3),
+            "not divisible by n_heads 3",
+        ),
+        ("chunk_size", serde_json::json!(0), "`chunk_size` = 0"),
+        (
+            "use_vae",
+            serde_json::json!("yes"),
+            "`use_vae` = \"yes\": expected true or false",
+        ),
+        (
+            "feedforward_activation",
+            serde_json::json!("tanh"),
+            "feedforward_activation `tanh`",
+        ),
+    ];
+    for (field, value, want) in cases {
+        let tmp = tempfile::tempdir().unwrap();
+        let ckpt = tmp.path().join("ckpt");
+        std::fs::create_dir(&ckpt).unwrap();
+        for e in std::fs::read_dir(&src).unwrap() {
+            let p = e.unwrap().path();
+            std::fs::copy(&p, ckpt.join(p.file_name().unwrap())).unwrap();
+        }
+        let path = ckpt.join("config.json");
+        let mut cfg: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        cfg[field] = value;
+        std::fs::write(&path, cfg.to_string()).unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_act-infer"))
+            .args(["predict", "--checkpoint", ckpt.to_str().unwrap(), "--input"])
+            .arg(src.join("predict_input.safetensors"))
+            .arg("--output")
+            .arg(tmp.path().join("a.safetensors"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{field}: {err}");
+        assert!(
+            err.contains("config.json") && err.contains(want),
+            "{field}: {err}"
+        );
+    }
+}

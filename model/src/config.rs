@@ -70,6 +70,15 @@ pub struct ActConfig {
     pub features: ActFeatures,
 }
 
+/// The largest sizes a config may ask for: well above any ACT trained (LeRobot's defaults are
+/// chunk 100, width 512, feed-forward 3200, 4 + 1 layers), well below what would exhaust memory
+/// before the network is built.
+pub const MAX_CHUNK: usize = 10_000;
+pub const MAX_WIDTH: usize = 8192;
+pub const MAX_FEEDFORWARD: usize = 65_536;
+pub const MAX_LAYERS: usize = 64;
+pub const MAX_FEATURE: usize = 4096;
+
 /// LeRobot's defaults.
 mod d {
     use super::Activation;
@@ -143,10 +152,60 @@ impl ActConfig {
         }
     }
 
-    /// The checks LeRobot's config makes, as errors.
+    /// Every value checked before a network is built from it: the ranges it must lie in (so no
+    /// assertion of burn's and no absurd allocation is reachable from a file), then the checks
+    /// LeRobot's config makes. Errors name the field, the value and what is allowed.
     pub fn validate(&self) -> Result<(), ModelError> {
         let bad = |m: String| Err(ModelError::Config(m));
+        if !(self.dropout.is_finite() && (0.0..1.0).contains(&self.dropout)) {
+            return bad(format!(
+                "`dropout` = {}: expected a probability in [0, 1)",
+                self.dropout
+            ));
+        }
+        if !(self.kl_weight.is_finite() && self.kl_weight >= 0.0) {
+            return bad(format!(
+                "`kl_weight` = {}: expected a finite number >= 0",
+                self.kl_weight
+            ));
+        }
+        if let Some(c) = self.temporal_ensemble_coeff
+            && !c.is_finite()
+        {
+            return bad(format!(
+                "`temporal_ensemble_coeff` = {c}: expected a finite number"
+            ));
+        }
         let f = &self.features;
+        let sizes = [
+            ("chunk_size", Some(self.chunk_size), MAX_CHUNK),
+            ("n_action_steps", Some(self.n_action_steps), MAX_CHUNK),
+            ("dim_model", Some(self.dim_model), MAX_WIDTH),
+            ("n_heads", Some(self.n_heads), MAX_WIDTH),
+            (
+                "dim_feedforward",
+                Some(self.dim_feedforward),
+                MAX_FEEDFORWARD,
+            ),
+            ("n_encoder_layers", Some(self.n_encoder_layers), MAX_LAYERS),
+            ("n_decoder_layers", Some(self.n_decoder_layers), MAX_LAYERS),
+            ("latent_dim", Some(self.latent_dim), MAX_WIDTH),
+            (
+                "n_vae_encoder_layers",
+                self.use_vae.then_some(self.n_vae_encoder_layers),
+                MAX_LAYERS,
+            ),
+            ("features.action_dim", Some(f.action_dim), MAX_FEATURE),
+            ("features.state_dim", f.state_dim, MAX_FEATURE),
+            ("features.env_state_dim", f.env_state_dim, MAX_FEATURE),
+        ];
+        for (name, v, max) in sizes {
+            if let Some(v) = v
+                && !(1..=max).contains(&v)
+            {
+                return bad(format!("`{name}` = {v}: expected 1 to {max}"));
+            }
+        }
         if f.cameras.is_empty() && f.env_state_dim.is_none() {
             return bad("ACT needs at least one camera or an environment state".into());
         }
@@ -223,5 +282,58 @@ impl Preset {
             action_dim: 14,
         };
         (ActConfig::new(f), cams, name)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state_only() -> ActConfig {
+        Preset::StateOnly.config().0
+    }
+
+    /// Each out-of-range value is refused, naming the field and the value.
+    #[test]
+    fn every_value_is_checked_before_a_network_is_built() {
+        assert!(state_only().validate().is_ok());
+        type Edit = fn(&mut ActConfig);
+        let cases: [(Edit, &str); 12] = [
+            (
+                |c| c.dropout = 9.223372036854776e18,
+                "`dropout` = 9223372036854776000",
+            ),
+            (|c| c.dropout = 1.0, "`dropout` = 1"),
+            (|c| c.dropout = f64::NAN, "`dropout` = NaN"),
+            (|c| c.kl_weight = -1.0, "`kl_weight` = -1"),
+            (|c| c.chunk_size = 0, "`chunk_size` = 0"),
+            (
+                |c| c.dim_model = 1 << 40,
+                "`dim_model` = 1099511627776: expected 1 to 8192",
+            ),
+            (|c| c.n_heads = 0, "`n_heads` = 0"),
+            (|c| c.n_heads = 7, "not divisible by n_heads 7"),
+            (|c| c.dim_feedforward = 0, "`dim_feedforward` = 0"),
+            (|c| c.n_decoder_layers = 1000, "`n_decoder_layers` = 1000"),
+            (
+                |c| c.features.state_dim = Some(0),
+                "`features.state_dim` = 0",
+            ),
+            (
+                |c| c.n_action_steps = 101,
+                "n_action_steps 101 exceeds chunk_size 100",
+            ),
+        ];
+        for (edit, want) in cases {
+            let mut c = state_only();
+            edit(&mut c);
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains(want), "{e:?} lacks {want:?}");
+        }
+        // The VAE's own depth only matters with the VAE.
+        let mut c = state_only();
+        c.use_vae = false;
+        c.n_vae_encoder_layers = 0;
+        assert!(c.validate().is_ok());
     }
 }

@@ -260,7 +260,7 @@ impl TrainConfig {
         let c: ActConfig = toml::Value::Table(t)
             .try_into()
             .map_err(|e: toml::de::Error| format!("[policy]: {e}"))?;
-        c.validate().map_err(|e| e.to_string())?;
+        c.validate().map_err(|e| format!("[policy] {e}"))?;
         Ok(c)
     }
 
@@ -356,6 +356,25 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("dim_modle"), "{e}");
+    }
+
+    /// A recipe's policy values are checked as a checkpoint's are, before a network is built.
+    #[test]
+    fn out_of_range_policy_values_name_the_file_and_the_field() {
+        for (set, want) in [
+            (
+                "policy.dropout=1.5",
+                "`dropout` = 1.5: expected a probability in [0, 1)",
+            ),
+            ("policy.dim_feedforward=0", "`dim_feedforward` = 0"),
+            ("policy.n_heads=5", "not divisible by n_heads 5"),
+            ("policy.feedforward_activation=\"tanh\"", "tanh"),
+        ] {
+            let e = TrainConfig::parse(MIN, Path::new("c.toml"), &[set.into()])
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("c.toml") && e.contains(want), "{set}: {e}");
+        }
     }
 
     #[test]
