@@ -134,8 +134,8 @@ pub fn validate_text(r: &Report) -> String {
     );
     let _ = writeln!(
         s,
-        "{:>4} {:<16} {:>9} {:>8} {:>9}  verdict",
-        "dim", "name", "mean", "std", "in ±3σ"
+        "{:>4} {:<16} {:>9} {:>8} {:>9} {:>8}  verdict",
+        "dim", "name", "mean", "std", "in ±3σ", "episode"
     );
     for d in &r.dims {
         let verdict = if !d.pass {
@@ -147,14 +147,20 @@ pub fn validate_text(r: &Report) -> String {
         };
         let _ = writeln!(
             s,
-            "{:>4} {:<16} {:>+9.4} {:>8.4} {:>8.2}%  {verdict}",
+            "{:>4} {:<16} {:>+9.4} {:>8.4} {:>8.2}% {:>8.1}  {verdict}",
             d.dim,
             d.name.as_deref().unwrap_or(""),
             d.mean,
             d.std,
             d.within_3 * 100.0,
+            d.episode_deviation,
         );
     }
+    let _ = writeln!(
+        s,
+        "episode: the widest gap, in spreads, that sets an episode apart from the others (an outlier from {})",
+        crate::validate::OUTLIER_GAP
+    );
     let failed = r.dims.iter().filter(|d| !d.pass).count();
     let heavy = r.dims.iter().filter(|d| d.heavy_tailed).count();
     if !r.outlier_episodes.is_empty() {

@@ -5,13 +5,16 @@
 //!   within 0.05 of 1 (stale or wrong stats.json);
 //! - NaN or inf values;
 //! - a constant dimension (stored std below 1e-6), which the normalization would divide by ~0;
-//! - outlier episodes: the values beyond 3σ of a dimension that misses the 99.7% screen are
-//!   concentrated in a few episodes, and those reach far beyond the screen ([`outlier_episodes`]).
+//! - outlier episodes: on some dimension, an episode's minimum, 10th percentile, median, 90th
+//!   percentile or maximum is set apart from the other episodes' by a gap of [`OUTLIER_GAP`]
+//!   spreads ([`episode_deviations`]). Episodes are judged against each other, so bad episodes
+//!   do not hide by inflating the statistics they are judged by, and every one of them is named
+//!   (up to a fifth of the episodes: beyond that they are a mode of the data).
 //!
 //! The playbook's 3σ screen (99.7% of normalized values within [-3, 3]) is a screen for bad
-//! demonstrations. When a dimension misses it but its tail is spread over most episodes (real
-//! motion at consistent phases, as in scripted demonstrations), the dimension is reported as
-//! heavy-tailed, with the frames where the tail sits, and passes. `strict` keeps the playbook's
+//! demonstrations. When a dimension misses it but no episode stands apart (real motion at
+//! consistent phases, as in scripted demonstrations), the dimension is reported as heavy-tailed,
+//! with the frames where the tail sits, and passes. `strict` keeps the playbook's
 //! literal rule: any dimension under 99.7% fails.
 
 use std::path::Path;
@@ -26,18 +29,26 @@ pub const STD_TOL: f64 = 0.05;
 pub const WITHIN_3: f64 = 0.997;
 /// LeRobot's MEAN_STD normalization: (x - mean) / (std + eps).
 pub const EPS: f64 = 1e-8;
-/// Outlier rule A: more than half of a dimension's beyond-3σ values in at most this share of the
-/// episodes (at least one episode).
-pub const CONCENTRATED_SHARE: f64 = 0.10;
-/// Outlier rule B: an episode whose own share of beyond-3σ frames is at least this many times the
-/// median episode's, and at least [`EPISODE_MIN_SHARE`].
-pub const EPISODE_RATIO: f64 = 5.0;
-pub const EPISODE_MIN_SHARE: f64 = 0.02;
-/// An episode singled out by rule A or B is an outlier only when its values reach this far
-/// (|z| ≥ 4.5: a Gaussian tail of 20,000 frames holds about 0.14 such values). Sustained mild
-/// excursions (3-4.5σ) in a few episodes are the extremes of real motion, as scripted
-/// demonstrations whose object lies far to one side show.
-pub const OUTLIER_Z: f64 = 4.5;
+/// An episode is an outlier on a dimension when, for one of its [`QUANTILES`], it belongs to a
+/// small group of episodes (at most [`MAX_OUTLIER_SHARE`] of them, at either end) separated from
+/// all the others by a gap of this many spreads. The spread is that of the quantile across the
+/// episodes (1.4826 times its median absolute deviation), and at least [`MIN_SPREAD`] of the
+/// dimension's own. A gap, not a distance from the mean: bad episodes cannot hide by inflating
+/// the statistics they are judged by, and real motion that varies from episode to episode (a
+/// waist turned further for a cube further away) is a continuum with no gap in it.
+pub const OUTLIER_GAP: f64 = 4.0;
+/// The spread a gap is measured in is never below this share of the dimension's own (1.4826 MAD
+/// over all frames, or the standard deviation where most frames sit at one value): where every
+/// episode is alike, natural differences would otherwise be infinitely far apart.
+pub const MIN_SPREAD: f64 = 0.5;
+/// The episode summaries compared: min, 10th percentile, median, 90th percentile, max. The
+/// median catches an offset or a drift, the tails and the extremes an excursion or a glitch.
+pub const QUANTILES: [f64; 5] = [0.0, 0.1, 0.5, 0.9, 1.0];
+/// A group larger than this share of the episodes is a mode of the data (a second way of doing
+/// the task), not outliers.
+pub const MAX_OUTLIER_SHARE: f64 = 0.2;
+/// Fewer episodes than this cannot be judged against each other.
+pub const MIN_EPISODES: usize = 5;
 
 /// Where a dimension's values beyond 3σ sit.
 #[derive(Debug, Clone, Serialize)]
@@ -70,6 +81,9 @@ pub struct DimVerdict {
     pub heavy_tailed: bool,
     /// Episode indices judged outliers on this dimension.
     pub outlier_episodes: Vec<usize>,
+    /// How far the farthest episode stands apart from the others: the gap, in spreads
+    /// ([`episode_deviations`]; an outlier from [`OUTLIER_GAP`]).
+    pub episode_deviation: f64,
     pub tail: Option<Tail>,
 }
 
@@ -85,55 +99,65 @@ pub struct Report {
     pub pass: bool,
 }
 
-/// The episodes a dimension's tail singles out. `beyond[e]`, `frames[e]` and `max_z[e]` are
-/// episode e's count of values beyond 3σ, its length and its largest |z|. Rule A: the fewest
-/// episodes that hold more than half of the values, when they are at most
-/// [`CONCENTRATED_SHARE`] of the episodes (at least one). Rule B: episodes whose share of frames
-/// beyond 3σ is at least [`EPISODE_RATIO`] times the median episode's and at least
-/// [`EPISODE_MIN_SHARE`], when they too are at most that share of the episodes. Of those, the
-/// episodes reaching [`OUTLIER_Z`].
-pub fn outlier_episodes(beyond: &[usize], frames: &[usize], max_z: &[f64]) -> Vec<usize> {
-    let total: usize = beyond.iter().sum();
-    if total == 0 {
-        return Vec::new();
+/// The quantile `q` of sorted values (linear between ranks).
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    let pos = (sorted.len() - 1) as f64 * q;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)
+}
+
+fn median(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    quantile(&s, 0.5)
+}
+
+/// 1.4826 times the median absolute deviation from the median: the standard deviation for
+/// Gaussian data, unmoved by a minority of outliers.
+fn robust_spread(v: &[f64]) -> f64 {
+    let m = median(v);
+    let dev: Vec<f64> = v.iter().map(|x| (x - m).abs()).collect();
+    1.4826 * median(&dev)
+}
+
+/// How far each episode stands apart from the others on one dimension: the widest gap, in
+/// spreads, that separates it (within a small group at either end) from the rest, over the
+/// [`QUANTILES`] (0 for episodes inside the bulk, without values, or when there are fewer than
+/// [`MIN_EPISODES`]). `episodes[e]` holds episode e's sorted finite values; `spread` is the
+/// dimension's own spread over all frames.
+pub fn episode_deviations(episodes: &[Vec<f64>], spread: f64) -> Vec<f64> {
+    let mut far = vec![0f64; episodes.len()];
+    let judged: Vec<usize> = (0..episodes.len())
+        .filter(|&e| !episodes[e].is_empty())
+        .collect();
+    let n = judged.len();
+    if n < MIN_EPISODES {
+        return far;
     }
-    let limit = ((beyond.len() as f64 * CONCENTRATED_SHARE).floor() as usize).max(1);
-    let mut order: Vec<usize> = (0..beyond.len()).collect();
-    order.sort_by(|&a, &b| beyond[b].cmp(&beyond[a]).then(a.cmp(&b)));
-    let mut rule_a = Vec::new();
-    let mut acc = 0;
-    for &e in &order {
-        acc += beyond[e];
-        rule_a.push(e);
-        if 2 * acc > total {
-            break;
+    let max_group = ((n as f64 * MAX_OUTLIER_SHARE).floor() as usize).max(1);
+    for q in QUANTILES {
+        let at: Vec<f64> = judged.iter().map(|&e| quantile(&episodes[e], q)).collect();
+        let scale = robust_spread(&at).max(MIN_SPREAD * spread).max(1e-12);
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by(|&a, &b| at[a].total_cmp(&at[b]));
+        // The k episodes at the top (and at the bottom), against the gap to the next one.
+        for k in 1..=max_group {
+            let top_gap = (at[order[n - k]] - at[order[n - k - 1]]) / scale;
+            for &i in &order[n - k..] {
+                far[judged[i]] = far[judged[i]].max(top_gap);
+            }
+            let bottom_gap = (at[order[k]] - at[order[k - 1]]) / scale;
+            for &i in &order[..k] {
+                far[judged[i]] = far[judged[i]].max(bottom_gap);
+            }
         }
     }
-    if rule_a.len() > limit {
-        rule_a.clear();
-    }
-    let shares: Vec<f64> = beyond
-        .iter()
-        .zip(frames)
-        .map(|(&b, &n)| b as f64 / n.max(1) as f64)
-        .collect();
-    let mut sorted = shares.clone();
-    sorted.sort_by(f64::total_cmp);
-    let median = sorted[sorted.len() / 2];
-    let mut rule_b: Vec<usize> = (0..shares.len())
-        .filter(|&e| shares[e] >= EPISODE_MIN_SHARE && shares[e] >= EPISODE_RATIO * median)
-        .collect();
-    if rule_b.len() > limit {
-        rule_b.clear();
-    }
-    let mut out: Vec<usize> = rule_a
-        .into_iter()
-        .chain(rule_b)
-        .filter(|&e| max_z[e] >= OUTLIER_Z)
-        .collect();
-    out.sort_unstable();
-    out.dedup();
-    out
+    far
+}
+
+/// The episodes at least [`OUTLIER_GAP`] apart from the others (by [`episode_deviations`]).
+pub fn outlier_episodes(far: &[f64]) -> Vec<usize> {
+    (0..far.len()).filter(|&e| far[e] >= OUTLIER_GAP).collect()
 }
 
 /// Checks feature `key` (normally `action`) against the stored stats.
@@ -161,7 +185,6 @@ pub fn check(ds: &LeRobotDataset, key: &str, strict: bool) -> Result<Report> {
     }
     let names = dim_names(&ds.info.features[key].names);
     let n = ds.num_frames();
-    let lengths: Vec<usize> = ds.episodes.iter().map(|e| e.length).collect();
     let mut dims = Vec::with_capacity(col.dim);
     for d in 0..col.dim {
         // One pass by episode: the normalized values, the non-finite ones, and where the values
@@ -171,6 +194,7 @@ pub fn check(ds: &LeRobotDataset, key: &str, strict: bool) -> Result<Report> {
         let (mut bad, mut first_bad) = (0usize, None);
         let mut beyond = vec![0usize; ds.episodes.len()];
         let mut max_z = vec![0f64; ds.episodes.len()];
+        let mut per_episode: Vec<Vec<f64>> = vec![Vec::new(); ds.episodes.len()];
         let mut at_frames = Vec::new();
         for (e, ep) in ds.episodes.iter().enumerate() {
             for i in ep.dataset_from_index..ep.dataset_to_index {
@@ -183,6 +207,7 @@ pub fn check(ds: &LeRobotDataset, key: &str, strict: bool) -> Result<Report> {
                 }
                 let v = (x - s.mean[d]) / (s.std[d] + EPS);
                 z.push(v);
+                per_episode[e].push(x);
                 max_z[e] = max_z[e].max(v.abs());
                 if v.abs() > 3.0 {
                     beyond[e] += 1;
@@ -232,9 +257,35 @@ pub fn check(ds: &LeRobotDataset, key: &str, strict: bool) -> Result<Report> {
                 top_episodes: top,
             }
         });
+        // Every episode against the others, on every dimension.
+        for v in &mut per_episode {
+            v.sort_by(f64::total_cmp);
+        }
+        let all: Vec<f64> = per_episode.iter().flatten().copied().collect();
+        let far = if all.is_empty() {
+            vec![0.0; per_episode.len()]
+        } else {
+            let std = {
+                let m = all.iter().sum::<f64>() / all.len() as f64;
+                (all.iter().map(|x| (x - m).powi(2)).sum::<f64>() / all.len() as f64).sqrt()
+            };
+            // The robust spread, unless most frames sit at one value (a joint at rest):
+            // then the standard deviation.
+            let mad = robust_spread(&all);
+            episode_deviations(&per_episode, if mad >= 0.1 * std { mad } else { std })
+        };
+        let outliers: Vec<usize> = outlier_episodes(&far)
+            .into_iter()
+            .map(|e| ds.episodes[e].episode_index)
+            .collect();
+        let worst = far.iter().copied().fold(0.0, f64::max);
+        if !strict && !outliers.is_empty() {
+            reasons.push(format!(
+                "outlier episodes {outliers:?}: a gap of up to {worst:.1} spreads separates them from the other episodes (the rule: {OUTLIER_GAP})"
+            ));
+        }
         let screened = within_3 < WITHIN_3;
         let mut warnings = Vec::new();
-        let mut outliers = Vec::new();
         let mut heavy_tailed = false;
         if screened {
             let screen = format!(
@@ -242,16 +293,10 @@ pub fn check(ds: &LeRobotDataset, key: &str, strict: bool) -> Result<Report> {
                 within_3 * 100.0,
                 WITHIN_3 * 100.0
             );
-            outliers = outlier_episodes(&beyond, &lengths, &max_z)
-                .into_iter()
-                .map(|e| ds.episodes[e].episode_index)
-                .collect();
             if strict {
                 reasons.push(screen);
             } else if !outliers.is_empty() {
-                reasons.push(format!(
-                    "{screen}; the tail is concentrated in outlier episodes {outliers:?}"
-                ));
+                // Said above.
             } else if let Some(t) = &tail {
                 heavy_tailed = true;
                 warnings.push(format!(
@@ -271,6 +316,7 @@ pub fn check(ds: &LeRobotDataset, key: &str, strict: bool) -> Result<Report> {
             warnings,
             heavy_tailed,
             outlier_episodes: if strict { Vec::new() } else { outliers },
+            episode_deviation: worst,
             tail,
         });
     }
@@ -404,31 +450,58 @@ pub fn dim_names(v: &serde_json::Value) -> Vec<String> {
 mod tests {
     use super::*;
 
+    /// 30 episodes of the same noisy motion (values in about [-1, 1]); `edit` changes some.
+    fn episodes(edit: impl Fn(usize, usize, f64) -> f64) -> Vec<Vec<f64>> {
+        (0..30)
+            .map(|e| {
+                let mut v: Vec<f64> = (0..100)
+                    .map(|t| {
+                        let x = (t as f64 * 0.063 + e as f64 * 0.37).sin()
+                            + 0.05 * ((t * 7 + e * 13) % 11) as f64;
+                        edit(e, t, x)
+                    })
+                    .collect();
+                v.sort_by(f64::total_cmp);
+                v
+            })
+            .collect()
+    }
+
+    fn judge(eps: &[Vec<f64>]) -> Vec<usize> {
+        let all: Vec<f64> = eps.iter().flatten().copied().collect();
+        outlier_episodes(&episode_deviations(eps, robust_spread(&all)))
+    }
+
     #[test]
-    fn concentrated_tails_name_their_episodes_and_spread_tails_none() {
-        // Two of 30 episodes hold nearly all of the tail.
-        let mut beyond = vec![0usize; 30];
-        beyond[3] = 40;
-        beyond[17] = 35;
-        beyond[8] = 1;
-        let mut z = vec![2.5; 30];
-        (z[3], z[17], z[8]) = (9.0, 8.0, 3.2);
-        assert_eq!(outlier_episodes(&beyond, &[400; 30], &z), vec![3, 17]);
-        // The same concentration of mild excursions (at most 3.8σ): the extremes of real motion.
-        let mild = vec![3.8; 30];
-        assert!(outlier_episodes(&beyond, &[400; 30], &mild).is_empty());
-        // Every episode has the same short excursion: no outlier.
-        assert!(outlier_episodes(&[15; 50], &[400; 50], &[6.0; 50]).is_empty());
-        // One episode with five times the others' share.
-        let mut b = vec![4usize; 20];
-        b[6] = 60;
-        assert_eq!(outlier_episodes(&b, &[400; 20], &[5.0; 20]), vec![6]);
-        // A fifth of the episodes sharing a tail is a mode of the data, not outliers.
-        let mut b = vec![0usize; 50];
-        for e in 0..10 {
-            b[e * 5] = 30;
-        }
-        assert!(outlier_episodes(&b, &[400; 50], &[6.0; 50]).is_empty());
-        assert!(outlier_episodes(&[0; 5], &[10; 5], &[0.0; 5]).is_empty());
+    fn episodes_are_judged_against_each_other() {
+        assert!(judge(&episodes(|_, _, x| x)).is_empty());
+        // Offsets, a drift and a brief excursion stand apart, however many of them there are
+        // up to a fifth of the episodes.
+        let offset = |bad: &'static [usize]| {
+            move |e: usize, _: usize, x: f64| if bad.contains(&e) { x + 9.0 } else { x }
+        };
+        assert_eq!(judge(&episodes(offset(&[4]))), vec![4]);
+        assert_eq!(judge(&episodes(offset(&[4, 11]))), vec![4, 11]);
+        assert_eq!(
+            judge(&episodes(offset(&[2, 9, 20, 21, 27]))),
+            vec![2, 9, 20, 21, 27]
+        );
+        let drift = |e: usize, t: usize, x: f64| if e % 10 == 3 { x + 0.08 * t as f64 } else { x };
+        assert_eq!(judge(&episodes(drift)), vec![3, 13, 23]);
+        let glitch = |e: usize, t: usize, x: f64| if e == 7 && t == 50 { 40.0 } else { x };
+        assert_eq!(judge(&episodes(glitch)), vec![7]);
+        // The same excursion in every episode, at amplitudes that vary from one to the next,
+        // and a mode shared by a third of the episodes: the data, not outliers.
+        let shared = |e: usize, t: usize, x: f64| {
+            if (40..55).contains(&t) {
+                x + 3.0 + 0.2 * (e % 7) as f64
+            } else {
+                x
+            }
+        };
+        assert!(judge(&episodes(shared)).is_empty());
+        assert!(judge(&episodes(|e, _, x| if e % 3 == 0 { x + 9.0 } else { x })).is_empty());
+        // Too few episodes to judge.
+        assert!(judge(&episodes(offset(&[1]))[..4]).is_empty());
     }
 }

@@ -181,3 +181,89 @@ fn nan_and_stale_stats_fail() {
         "{v:#}"
     );
 }
+
+/// The contaminations validate exists to catch, each judged without the statistics the bad
+/// episodes inflate: every bad episode is named, and `--reject-outliers` leaves out exactly
+/// those.
+#[test]
+fn every_bad_episode_is_named_even_when_it_inflates_the_stats() {
+    let tmp = tempfile::tempdir().unwrap();
+    type Case = (
+        &'static str,
+        usize,
+        fn(usize, usize, usize) -> f32,
+        Vec<usize>,
+    );
+    let cases: [Case; 4] = [
+        // One episode of 30 offset by +9 on dimension 0 (about 13 times its spread).
+        (
+            "one_of_30",
+            30,
+            |e, _, d| if e == 12 && d == 0 { 9.0 } else { 0.0 },
+            vec![12],
+        ),
+        // Two of 20: enough to inflate the std they would be judged by to 3.5σ.
+        (
+            "two_of_20",
+            20,
+            |e, _, d| {
+                if (e == 5 || e == 14) && d == 0 {
+                    9.0
+                } else {
+                    0.0
+                }
+            },
+            vec![5, 14],
+        ),
+        // Three of 24 drifting the same way (a sensor walking off).
+        (
+            "three_drift_of_24",
+            24,
+            |e, t, d| {
+                if [2, 9, 19].contains(&e) && d == 1 {
+                    t as f32 * 0.1
+                } else {
+                    0.0
+                }
+            },
+            vec![2, 9, 19],
+        ),
+        // A heavy tail every episode shares at the same phase, its amplitude varying.
+        (
+            "shared_tail",
+            40,
+            |e, t, d| {
+                if d == 4 && (31..=38).contains(&t) {
+                    0.6 + 0.1 * (e % 9) as f32
+                } else {
+                    0.0
+                }
+            },
+            vec![],
+        ),
+    ];
+    for (name, n, spike, want) in cases {
+        let d = tmp.path().join(name);
+        write(&d, n, spike);
+        let (ok, v) = validate(&d, &[]);
+        assert_eq!(
+            v["outlier_episodes"],
+            serde_json::json!(want),
+            "{name}: {v:#}"
+        );
+        assert_eq!(ok, want.is_empty(), "{name}");
+        if want.is_empty() {
+            continue;
+        }
+        let fixed = tmp.path().join(format!("{name}_fixed"));
+        let (_, v) = validate(&d, &["--fix", fixed.to_str().unwrap(), "--reject-outliers"]);
+        assert_eq!(
+            v["fix"]["rejected_episodes"],
+            serde_json::json!(want),
+            "{name}"
+        );
+        assert_eq!(v["fix"]["episodes_written"], n - want.len());
+        let (ok, v) = validate(&fixed, &[]);
+        assert!(ok, "{name}: the copy passes: {v:#}");
+    }
+}

@@ -42,13 +42,16 @@ enum Command {
     },
     /// Check the stored stats normalize the actions: per dimension mean within 0.01 of 0 and std
     /// within 0.05 of 1 (else the stats are stale), no NaN or inf, no constant dimension, and the
-    /// playbook's 3σ screen (99.7% within [-3, 3]). A dimension under 99.7% fails when its tail is
-    /// concentrated in a few episodes (they are named as outliers), and passes with a heavy-tail
-    /// warning when the tail is spread over most episodes. Exits 1 on failure.
+    /// playbook's 3σ screen (99.7% within [-3, 3]), and no outlier episode. A dimension under
+    /// 99.7% with no outlier episode passes with a heavy-tail warning (real motion). Exits 1 on
+    /// failure.
     #[command(
-        after_help = "Outlier episodes: the fewest episodes holding more than half of a \
-        dimension's values beyond 3σ, when they are at most 10% of the episodes; or an episode \
-        whose share of frames beyond 3σ is at least 5 times the median episode's and at least 2%."
+        after_help = "Outlier episodes: on some dimension, the episode's minimum, 10th \
+        percentile, median, 90th percentile or maximum is set apart from the other episodes' by a \
+        gap of 4 spreads (the spread of that quantile across episodes, 1.4826 x its median \
+        absolute deviation, and at least half the dimension's own), in a group of at most a fifth \
+        of the episodes at either end. Every such episode is named; real motion that varies \
+        from episode to episode is a continuum, with no gap."
     )]
     Validate {
         dataset: PathBuf,
