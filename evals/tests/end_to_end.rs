@@ -94,3 +94,35 @@ fn record_train_rollout() {
     assert_eq!(frames.len(), (steps + 1) * 96 * 128 * 3);
     sim.close().unwrap();
 }
+
+/// The main job's own recording (50 scripted transfer-cube demonstrations, seed 0) passes
+/// `act-data validate`: the cube far to one side in some episodes turns the right waist further,
+/// a continuum across episodes, not outliers.
+#[test]
+fn the_main_jobs_recording_passes_validate() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("demos");
+    let mut sim = Sim::start(SimConfig::discover().expect("run evals/setup-sim.sh")).unwrap();
+    let rec = record(
+        &mut sim,
+        &RecordConfig {
+            task: Task::TransferCube,
+            episodes: 50,
+            seed: 0,
+            max_attempts: 100,
+            keep_failed: false,
+            cameras: vec![],
+            size: (480, 640),
+            quality: Quality::Stock,
+            out: ds.clone(),
+        },
+        None,
+    )
+    .unwrap();
+    assert_eq!(rec.kept, 50);
+    let dataset = act_data::LeRobotDataset::open(&ds).unwrap();
+    let r = act_data::validate::check(&dataset, "action", false).unwrap();
+    let widest = r.dims.iter().map(|d| d.episode_deviation).fold(0.0, f64::max);
+    assert!(r.pass && r.outlier_episodes.is_empty(), "{}", act_data::cli::validate_text(&r));
+    assert!(widest < act_data::validate::OUTLIER_GAP / 2.0, "widest gap {widest}");
+}
