@@ -159,3 +159,72 @@ fn missing_stats_entry_is_an_error_not_a_pass_through() {
     let stats = ds.stats.as_ref().unwrap();
     assert!(!stats.0.is_empty() && !stats.0.contains_key("action"));
 }
+
+/// Seeded mutations of every file of a real LeRobot dataset (meta JSON, the episode and task
+/// tables, the frame parquet) and of an RLDS TFRecord shard, through opening, sampling and
+/// importing: each gives a result or an error, never a panic.
+#[test]
+fn mutated_datasets_and_tfrecords_give_errors_not_panics() {
+    use act_data::mutate::{Mutator, no_panic};
+    let mut rng = Mutator::new(32);
+    let files = [
+        "meta/info.json",
+        "meta/stats.json",
+        "meta/tasks.parquet",
+        "meta/episodes/chunk-000/file-000.parquet",
+        "data/chunk-000/file-000.parquet",
+    ];
+    let cfg = act_data::chunk::ChunkConfig {
+        chunk_size: 10,
+        n_obs_steps: 1,
+    };
+    let mut refused = 0;
+    for k in 0..600 {
+        let (_tmp, dir) = copy_fixture("v30_state");
+        let file = dir.join(files[k % files.len()]);
+        let bytes = std::fs::read(&file).unwrap();
+        std::fs::write(&file, rng.mutate(&bytes)).unwrap();
+        let r = no_panic(|| -> act_data::Result<()> {
+            let ds = LeRobotDataset::open(&dir)?;
+            let frames = act_data::sample::DirectFrames::new(&ds, None);
+            for i in [0, ds.num_frames() / 2, ds.num_frames().saturating_sub(1)] {
+                act_data::sample::build_sample(&ds, &frames, i, &cfg)?;
+            }
+            if ds.stats.is_some() {
+                act_data::validate::check(&ds, "action", false)?;
+            }
+            Ok(())
+        });
+        match r {
+            Ok(Err(_)) => refused += 1,
+            Ok(Ok(())) => {}
+            Err(p) => panic!("{}, mutation {k}: panicked: {p}", files[k % files.len()]),
+        }
+    }
+    assert!(refused > 60, "{refused} of 600 refused");
+
+    let src = common::fixtures().join("rlds_tfds");
+    let shard = "act_rlds_fixture-train.tfrecord-00000-of-00002";
+    let original = std::fs::read(src.join(shard)).unwrap();
+    let mut refused = 0;
+    for k in 0..150 {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("rlds");
+        std::fs::create_dir(&dir).unwrap();
+        for e in std::fs::read_dir(&src).unwrap() {
+            let p = e.unwrap().path();
+            std::fs::copy(&p, dir.join(p.file_name().unwrap())).unwrap();
+        }
+        std::fs::write(dir.join(shard), rng.mutate(&original)).unwrap();
+        let cfg = act_data::rlds::ImportConfig {
+            image_storage: act_data::writer::ImageStorage::Png,
+            ..Default::default()
+        };
+        match no_panic(|| act_data::rlds::import(&dir, &tmp.path().join("out"), &cfg)) {
+            Ok(Err(_)) => refused += 1,
+            Ok(Ok(_)) => {}
+            Err(p) => panic!("TFRecord mutation {k}: panicked: {p}"),
+        }
+    }
+    assert!(refused > 15, "{refused} of 150 refused");
+}

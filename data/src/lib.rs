@@ -29,6 +29,7 @@ pub mod dataset;
 pub mod dataset_stats;
 pub mod error;
 pub mod info;
+pub mod mutate;
 pub mod numpy;
 pub mod plot;
 pub mod progress;

@@ -122,7 +122,18 @@ fn the_main_jobs_recording_passes_validate() {
     assert_eq!(rec.kept, 50);
     let dataset = act_data::LeRobotDataset::open(&ds).unwrap();
     let r = act_data::validate::check(&dataset, "action", false).unwrap();
-    let widest = r.dims.iter().map(|d| d.episode_deviation).fold(0.0, f64::max);
-    assert!(r.pass && r.outlier_episodes.is_empty(), "{}", act_data::cli::validate_text(&r));
-    assert!(widest < act_data::validate::OUTLIER_GAP / 2.0, "widest gap {widest}");
+    let widest = r
+        .dims
+        .iter()
+        .map(|d| d.episode_deviation)
+        .fold(0.0, f64::max);
+    assert!(
+        r.pass && r.outlier_episodes.is_empty(),
+        "{}",
+        act_data::cli::validate_text(&r)
+    );
+    assert!(
+        widest < act_data::validate::OUTLIER_GAP / 2.0,
+        "widest gap {widest}"
+    );
 }

@@ -302,26 +302,13 @@ fn numpy_episodes_import_with_their_values() {
     assert!(!tmp.path().join("bad").exists());
 }
 
-/// Deterministic noise for the mutations.
-struct Lcg(u64);
-
-impl Lcg {
-    fn next(&mut self, n: usize) -> usize {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((self.0 >> 33) as usize) % n.max(1)
-    }
-}
-
 /// Seeded mutations of real bags (bit flips, bytes overwritten, lengths inflated to 0xFFFFFFFF,
-/// truncation) through the whole read path: each gives a result or an error, never a panic.
+/// truncation, stretches deleted or repeated) through the whole read path: each gives a result or an error, never a panic.
 #[test]
 fn mutated_bags_give_errors_not_panics() {
     let tmp = tempfile::tempdir().unwrap();
     let cfg = config(&MAPS);
-    let mut rng = Lcg(29);
+    let mut rng = act_data::mutate::Mutator::new(29);
     let mut errors = 0;
     let mut total = 0;
     for (input, ext) in [
@@ -333,25 +320,10 @@ fn mutated_bags_give_errors_not_panics() {
     ] {
         let original = std::fs::read(fixtures().join("rosbag").join(input)).unwrap();
         for k in 0..150 {
-            let mut b = original.clone();
-            match k % 4 {
-                0 => (0..1 + rng.next(8)).for_each(|_| {
-                    let i = rng.next(b.len());
-                    b[i] ^= 1 << rng.next(8);
-                }),
-                1 => {
-                    let i = rng.next(b.len() - 4);
-                    b[i..i + 4].copy_from_slice(&[0xff; 4]);
-                }
-                2 => {
-                    let i = rng.next(b.len());
-                    b[i] = rng.next(256) as u8;
-                }
-                _ => b.truncate(rng.next(b.len())),
-            }
+            let b = rng.mutate(&original);
             let path = tmp.path().join(format!("m.{ext}"));
             std::fs::write(&path, &b).unwrap();
-            let r = std::panic::catch_unwind(|| act_data::rosbag::read_episode(&path, &cfg));
+            let r = act_data::mutate::no_panic(|| act_data::rosbag::read_episode(&path, &cfg));
             match r {
                 // A decoder thread's panic comes back as an error that says so.
                 Ok(Err(e)) if e.to_string().contains("panicked") => {
@@ -359,11 +331,40 @@ fn mutated_bags_give_errors_not_panics() {
                 }
                 Ok(Err(_)) => errors += 1,
                 Ok(Ok(_)) => {}
-                Err(_) => panic!("{input}, mutation {k}: panicked"),
+                Err(p) => panic!("{input}, mutation {k}: panicked: {p}"),
             }
             total += 1;
         }
     }
     // Most mutations hit image bytes and still decode; the structural ones must be refused.
     assert!(errors > total / 10, "{errors} of {total} refused");
+}
+
+/// Found by `cargo run -p act-data --example fuzz -- --seed 1`: its input 844, an MCAP whose
+/// `/cmd` array changes length mid-topic, once slipped past the layout check and panicked in the
+/// interpolation. Replayed here (a mutation's draws do not depend on the input it mutates).
+#[test]
+fn an_array_whose_length_changes_is_an_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let original = std::fs::read(fixtures().join("rosbag/mcap/ep_001.mcap")).unwrap();
+    let mut rng = act_data::mutate::Mutator::new(1);
+    for _ in 0..844 {
+        rng.mutate(&original);
+    }
+    let path = tmp.path().join("m.mcap");
+    std::fs::write(&path, rng.mutate(&original)).unwrap();
+    let cfg = ImportConfig::new(
+        50.0,
+        [
+            "/joint_states=observation.state",
+            "/cmd=action",
+            "/wrist/jpeg=observation.images.w",
+        ]
+        .iter()
+        .map(|m| parse_map(m).unwrap())
+        .collect(),
+    );
+    let r = act_data::mutate::no_panic(|| act_data::rosbag::read_episode(&path, &cfg));
+    let e = r.expect("no panic").err().expect("an error").to_string();
+    assert!(e.contains("the first message has"), "{e}");
 }

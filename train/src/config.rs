@@ -377,6 +377,36 @@ mod tests {
         }
     }
 
+    /// Seeded mutations of the shipped recipes: each parses or gives an error, never a panic.
+    #[test]
+    fn mutated_recipes_give_errors_not_panics() {
+        use act_data::mutate::{Mutator, no_panic};
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let mut rng = Mutator::new(31);
+        let mut refused = 0;
+        let mut total = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let path = e.unwrap().path();
+            if path.extension().and_then(|x| x.to_str()) != Some("toml") {
+                continue;
+            }
+            let text = std::fs::read(&path).unwrap();
+            for k in 0..300 {
+                let m = String::from_utf8_lossy(&rng.mutate(&text)).into_owned();
+                match no_panic(|| TrainConfig::parse(&m, &path, &[])) {
+                    Ok(Err(_)) => refused += 1,
+                    Ok(Ok(_)) => {}
+                    Err(p) => panic!("{}, mutation {k}: panicked: {p}", path.display()),
+                }
+                total += 1;
+            }
+        }
+        assert!(
+            total > 0 && refused > total / 4,
+            "{refused} of {total} refused"
+        );
+    }
+
     #[test]
     fn overrides_set_one_key() {
         let c = TrainConfig::parse(

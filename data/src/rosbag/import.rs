@@ -305,16 +305,18 @@ fn read_streams(bag: &Bag, sources: &[Source<'_>], time: TimeSource) -> Result<V
             }
             let (v, names) =
                 msg::numbers(s.kind, &s.field, m.data, s.serialization).map_err(fail)?;
-            let v = match (&st.names, names) {
-                (Some(order), Some(names)) if s.kind == Kind::JointState => {
-                    reorder(v, &names, order, n).map_err(fail)?
+            // The first message fixes the layout (and a JointState's joint order).
+            let v = if n == 0 {
+                st.dim = v.len();
+                st.names = names;
+                v
+            } else {
+                match (&st.names, names) {
+                    (Some(order), Some(names)) if s.kind == Kind::JointState => {
+                        reorder(v, &names, order, n).map_err(fail)?
+                    }
+                    _ => v,
                 }
-                (None, names) => {
-                    st.dim = v.len();
-                    st.names = names;
-                    v
-                }
-                (_, _) => v,
             };
             if v.len() != st.dim {
                 return Err(fail(format!(

@@ -1,0 +1,186 @@
+//! A longer run of the seeded mutation tests: real inputs (a LeRobot dataset's files, an RLDS
+//! TFRecord shard, ROS bags of every storage, `.npz` episodes) mutated and read for N minutes,
+//! round-robin. Prints the inputs tried per parser, how many were refused with an error, and the
+//! panics (there must be none); exits 1 on a panic.
+//!
+//! ```text
+//! cargo run -p act-data --example fuzz -- --minutes 5 [--seed 1]
+//! ```
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use act_data::mutate::{Mutator, no_panic};
+
+/// One parser: the file it mutates (inside a copy of `fixture`) and how it reads the copy.
+struct Target {
+    name: &'static str,
+    fixture: &'static str,
+    file: &'static str,
+    read: fn(&Path) -> act_data::Result<()>,
+}
+
+fn dataset(dir: &Path) -> act_data::Result<()> {
+    let ds = act_data::LeRobotDataset::open(dir)?;
+    let frames = act_data::sample::DirectFrames::new(&ds, None);
+    let cfg = act_data::chunk::ChunkConfig {
+        chunk_size: 10,
+        n_obs_steps: 1,
+    };
+    for i in [0, ds.num_frames() / 2, ds.num_frames().saturating_sub(1)] {
+        act_data::sample::build_sample(&ds, &frames, i, &cfg)?;
+    }
+    Ok(())
+}
+
+fn rlds(dir: &Path) -> act_data::Result<()> {
+    let cfg = act_data::rlds::ImportConfig {
+        image_storage: act_data::writer::ImageStorage::Png,
+        ..Default::default()
+    };
+    let out = tempfile::tempdir().map_err(|e| act_data::DataError::io(dir, e))?;
+    act_data::rlds::import(dir, &out.path().join("out"), &cfg).map(|_| ())
+}
+
+fn bag(path: &Path) -> act_data::Result<()> {
+    let maps = [
+        "/joint_states=observation.state",
+        "/cmd=action",
+        "/wrist/jpeg=observation.images.w",
+    ];
+    let maps = maps
+        .iter()
+        .filter_map(|m| act_data::rosbag::parse_map(m).ok())
+        .collect();
+    act_data::rosbag::read_episode(path, &act_data::rosbag::ImportConfig::new(50.0, maps))
+        .map(|_| ())
+}
+
+fn npz(path: &Path) -> act_data::Result<()> {
+    act_data::numpy::read_npz(path).map(|_| ())
+}
+
+const TARGETS: [Target; 9] = [
+    Target {
+        name: "info.json",
+        fixture: "v30_state",
+        file: "meta/info.json",
+        read: dataset,
+    },
+    Target {
+        name: "stats.json",
+        fixture: "v30_state",
+        file: "meta/stats.json",
+        read: dataset,
+    },
+    Target {
+        name: "episodes parquet",
+        fixture: "v30_state",
+        file: "meta/episodes/chunk-000/file-000.parquet",
+        read: dataset,
+    },
+    Target {
+        name: "data parquet",
+        fixture: "v30_state",
+        file: "data/chunk-000/file-000.parquet",
+        read: dataset,
+    },
+    Target {
+        name: "TFRecord",
+        fixture: "rlds_tfds",
+        file: "act_rlds_fixture-train.tfrecord-00000-of-00002",
+        read: rlds,
+    },
+    Target {
+        name: "ROS 1 bag",
+        fixture: "rosbag/ros1",
+        file: "ep_000.bag",
+        read: |d| bag(&d.join("ep_000.bag")),
+    },
+    Target {
+        name: "ROS 1 bag (LZ4)",
+        fixture: "rosbag/ros1_compressed",
+        file: "ep_000.bag",
+        read: |d| bag(&d.join("ep_000.bag")),
+    },
+    Target {
+        name: "MCAP (zstd)",
+        fixture: "rosbag/mcap",
+        file: "ep_001.mcap",
+        read: |d| bag(&d.join("ep_001.mcap")),
+    },
+    Target {
+        name: ".npz",
+        fixture: "numpy/episodes",
+        file: "episode_1.npz",
+        read: |d| npz(&d.join("episode_1.npz")),
+    },
+];
+
+fn copy_dir(src: &Path, dst: &Path) -> std::io::Result<()> {
+    std::fs::create_dir_all(dst)?;
+    for e in std::fs::read_dir(src)? {
+        let p = e?.path();
+        let to = dst.join(p.file_name().unwrap_or_default());
+        if p.is_dir() {
+            copy_dir(&p, &to)?
+        } else {
+            std::fs::copy(&p, &to).map(|_| ())?
+        }
+    }
+    Ok(())
+}
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let arg = |k: &str| {
+        args.iter()
+            .position(|a| a == k)
+            .and_then(|i| args.get(i + 1))
+    };
+    let minutes: f64 = arg("--minutes").map_or(Ok(1.0), |v| v.parse())?;
+    let seed: u64 = arg("--seed").map_or(Ok(1), |v| v.parse())?;
+    let fixtures = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures");
+    let mut rng = Mutator::new(seed);
+    let mut counts = vec![(0usize, 0usize, 0usize); TARGETS.len()];
+    let end = Instant::now() + Duration::from_secs_f64(minutes * 60.0);
+    let start = Instant::now();
+    let mut k = 0;
+    while Instant::now() < end {
+        let t = &TARGETS[k % TARGETS.len()];
+        let tmp = tempfile::tempdir()?;
+        let dir = tmp.path().join("in");
+        copy_dir(&fixtures.join(t.fixture), &dir)?;
+        let file = dir.join(t.file);
+        let bytes = std::fs::read(&file)?;
+        std::fs::write(&file, rng.mutate(&bytes))?;
+        let c = &mut counts[k % TARGETS.len()];
+        c.0 += 1;
+        match no_panic(|| (t.read)(&dir)) {
+            Ok(Err(_)) => c.1 += 1,
+            Ok(Ok(())) => {}
+            Err(p) => {
+                c.2 += 1;
+                eprintln!("PANIC {} (seed {seed}, input {k}): {p}", t.name);
+            }
+        }
+        k += 1;
+    }
+    let secs = start.elapsed().as_secs_f64();
+    println!(
+        "{k} mutated inputs in {secs:.0} s ({:.0}/s), seed {seed}",
+        k as f64 / secs
+    );
+    println!(
+        "{:<20} {:>8} {:>8} {:>7}",
+        "parser", "inputs", "refused", "panics"
+    );
+    for (t, (n, refused, panics)) in TARGETS.iter().zip(&counts) {
+        println!("{:<20} {n:>8} {refused:>8} {panics:>7}", t.name);
+    }
+    let panics: usize = counts.iter().map(|c| c.2).sum();
+    if panics > 0 {
+        anyhow::bail!("{panics} panics");
+    }
+    Ok(())
+}
