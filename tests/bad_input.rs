@@ -228,3 +228,30 @@ fn mutated_datasets_and_tfrecords_give_errors_not_panics() {
     }
     assert!(refused > 15, "{refused} of 150 refused");
 }
+
+/// Found by `cargo run -p act-data --example fuzz -- --seed 7`: its inputs 11055 (a frame
+/// parquet) and 12881 (an episode table) made the parquet crate panic ("Decoder for dict should
+/// have been set", "column start and length should not be negative"). Replayed here (a
+/// mutation's draws do not depend on the input it mutates): both are errors naming the file.
+#[test]
+fn parquet_files_that_panic_the_reader_are_errors() {
+    use act_data::mutate::{Mutator, no_panic};
+    for (input, file) in [
+        (11055, "data/chunk-000/file-000.parquet"),
+        (12881, "meta/episodes/chunk-000/file-000.parquet"),
+    ] {
+        let (_tmp, dir) = copy_fixture("v30_state");
+        let path = dir.join(file);
+        let bytes = std::fs::read(&path).unwrap();
+        let mut rng = Mutator::new(7);
+        for _ in 0..input {
+            rng.mutate(&bytes);
+        }
+        std::fs::write(&path, rng.mutate(&bytes)).unwrap();
+        let e = no_panic(|| LeRobotDataset::open(&dir).map(|_| ()))
+            .unwrap_or_else(|p| panic!("input {input}: panicked: {p}"))
+            .expect_err("a corrupt parquet")
+            .to_string();
+        assert!(e.contains(file), "input {input}: {e}");
+    }
+}

@@ -4,7 +4,14 @@
 //! panics (there must be none); exits 1 on a panic.
 //!
 //! ```text
-//! cargo run -p act-data --example fuzz -- --minutes 5 [--seed 1]
+//! cargo run -p act-data --example fuzz -- --minutes 5 [--seed 1] [--keep DIR]
+//! ```
+//!
+//! `--keep DIR` writes each input to DIR/current.bin (and its number and parser to
+//! DIR/current.txt) before reading it, so a crash that no test can catch (an abort, the kernel's
+//! OOM killer) leaves its input behind.
+//!
+//! ```text
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -140,6 +147,10 @@ fn main() -> anyhow::Result<()> {
     };
     let minutes: f64 = arg("--minutes").map_or(Ok(1.0), |v| v.parse())?;
     let seed: u64 = arg("--seed").map_or(Ok(1), |v| v.parse())?;
+    let keep = arg("--keep").map(PathBuf::from);
+    if let Some(k) = &keep {
+        std::fs::create_dir_all(k)?;
+    }
     let fixtures = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures");
     let mut rng = Mutator::new(seed);
     let mut counts = vec![(0usize, 0usize, 0usize); TARGETS.len()];
@@ -154,6 +165,11 @@ fn main() -> anyhow::Result<()> {
         let file = dir.join(t.file);
         let bytes = std::fs::read(&file)?;
         std::fs::write(&file, rng.mutate(&bytes))?;
+        // Where a crash (an abort, the OOM killer) leaves the input that caused it.
+        if let Some(keep) = &keep {
+            std::fs::write(keep.join("current.txt"), format!("{k} {}\n", t.name))?;
+            std::fs::copy(&file, keep.join("current.bin"))?;
+        }
         let c = &mut counts[k % TARGETS.len()];
         c.0 += 1;
         match no_panic(|| (t.read)(&dir)) {

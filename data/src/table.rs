@@ -13,8 +13,24 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
 use crate::error::{DataError, Result};
 
-/// Reads a whole parquet file into one record batch.
+/// Reads a whole parquet file into one record batch. The parquet crate panics on some corrupt
+/// files (a dictionary page missing, a negative column length): those panics come back as errors
+/// that name the file.
 pub fn read_parquet(path: &Path) -> Result<RecordBatch> {
+    std::panic::catch_unwind(|| read_parquet_unguarded(path)).unwrap_or_else(|p| {
+        let what = p
+            .downcast_ref::<String>()
+            .cloned()
+            .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_default();
+        Err(DataError::parquet(
+            path,
+            format!("the file is corrupt (the parquet reader failed: {what})"),
+        ))
+    })
+}
+
+fn read_parquet_unguarded(path: &Path) -> Result<RecordBatch> {
     let file = File::open(path).map_err(|e| DataError::io(path, e))?;
     let builder =
         ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| DataError::parquet(path, e))?;

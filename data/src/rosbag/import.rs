@@ -16,6 +16,9 @@ use crate::error::{DataError, Result};
 use crate::info::{Dtype, Feature};
 use crate::writer::{DatasetWriter, EpisodeData, ImageStorage, WriterConfig};
 
+/// The longest episode a bag may make, in seconds (a day: any recording is shorter).
+pub const MAX_EPISODE_S: f64 = 24.0 * 3600.0;
+
 /// Which clock a message's time is read from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -447,15 +450,31 @@ fn convert_bag(path: &Path, cfg: &ImportConfig, max_gap: i64) -> Result<Episode>
         spans.insert(&s.map.topic, (st.times[0], st.times[st.times.len() - 1]));
     }
     let span_list: Vec<(i64, i64)> = spans.values().copied().collect();
-    let ticks = clock::grid(&span_list, cfg.fps).ok_or_else(|| {
-        let list: Vec<String> = spans
+    let list = || {
+        spans
             .iter()
             .map(|(t, (a, b))| format!("{t} {:.3}-{:.3} s", *a as f64 / 1e9, *b as f64 / 1e9))
-            .collect();
+            .collect::<Vec<String>>()
+            .join(", ")
+    };
+    // The grid is sized by the stamps, which come from the file: a wrong clock (a stamp years
+    // off) would otherwise ask for billions of frames.
+    let start = span_list.iter().map(|s| s.0).max().unwrap_or(0);
+    let end = span_list.iter().map(|s| s.1).min().unwrap_or(0);
+    if (end as f64 - start as f64) / 1e9 > MAX_EPISODE_S {
+        return Err(DataError::Invalid(format!(
+            "{}: the mapped topics overlap for {:.1} hours, more than an episode's {} (a clock or stamp far off?): {}",
+            path.display(),
+            (end - start) as f64 / 3.6e12,
+            MAX_EPISODE_S / 3600.0,
+            list()
+        )));
+    }
+    let ticks = clock::grid(&span_list, cfg.fps).ok_or_else(|| {
         DataError::Invalid(format!(
             "{}: the mapped topics do not overlap in time: {}",
             path.display(),
-            list.join(", ")
+            list()
         ))
     })?;
     let mut ep = Episode {
