@@ -176,3 +176,47 @@ fn hostile_config_values_are_errors_not_panics() {
         );
     }
 }
+
+/// Seeded mutations of a real LeRobot checkpoint's files (config.json, the weights, the
+/// normalizer's statistics), through loading and one prediction: each gives a result or an
+/// error, never a panic.
+#[test]
+fn mutated_checkpoints_give_errors_not_panics() {
+    use act_data::mutate::{Mutator, no_panic};
+    let src = fixtures().join("policy_state");
+    let files = [
+        "config.json",
+        "model.safetensors",
+        "policy_preprocessor_step_3_normalizer_processor.safetensors",
+        "policy_postprocessor_step_0_unnormalizer_processor.safetensors",
+        "policy_preprocessor.json",
+    ];
+    let batch =
+        act_model::weights::read_safetensors_f32(&src.join("predict_input.safetensors")).unwrap();
+    let device = burn::tensor::Device::flex();
+    let mut rng = Mutator::new(30);
+    let mut refused = 0;
+    for k in 0..250 {
+        let tmp = tempfile::tempdir().unwrap();
+        let ckpt = tmp.path().join("ckpt");
+        std::fs::create_dir(&ckpt).unwrap();
+        for e in std::fs::read_dir(&src).unwrap() {
+            let p = e.unwrap().path();
+            std::fs::copy(&p, ckpt.join(p.file_name().unwrap())).unwrap();
+        }
+        let file = ckpt.join(files[k % files.len()]);
+        let bytes = std::fs::read(&file).unwrap();
+        std::fs::write(&file, rng.mutate(&bytes)).unwrap();
+        let r = no_panic(|| -> Result<(), act_infer::InferError> {
+            let policy = act_infer::Policy::load(&ckpt, &device)?;
+            policy.predict_batch(&batch)?;
+            Ok(())
+        });
+        match r {
+            Ok(Err(_)) => refused += 1,
+            Ok(Ok(())) => {}
+            Err(p) => panic!("{}, mutation {k}: panicked: {p}", files[k % files.len()]),
+        }
+    }
+    assert!(refused > 50, "{refused} of 250 refused");
+}
