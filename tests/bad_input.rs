@@ -165,7 +165,7 @@ fn missing_stats_entry_is_an_error_not_a_pass_through() {
 /// importing: each gives a result or an error, never a panic.
 #[test]
 fn mutated_datasets_and_tfrecords_give_errors_not_panics() {
-    use act_data::mutate::{Mutator, no_panic};
+    use act_data::mutate::{Mutator, refused};
     let mut rng = Mutator::new(32);
     let files = [
         "meta/info.json",
@@ -178,13 +178,13 @@ fn mutated_datasets_and_tfrecords_give_errors_not_panics() {
         chunk_size: 10,
         n_obs_steps: 1,
     };
-    let mut refused = 0;
+    let mut errors = 0;
     for k in 0..600 {
         let (_tmp, dir) = copy_fixture("v30_state");
         let file = dir.join(files[k % files.len()]);
         let bytes = std::fs::read(&file).unwrap();
         std::fs::write(&file, rng.mutate(&bytes)).unwrap();
-        let r = no_panic(|| -> act_data::Result<()> {
+        let r = refused(|| -> act_data::Result<()> {
             let ds = LeRobotDataset::open(&dir)?;
             let frames = act_data::sample::DirectFrames::new(&ds, None);
             for i in [0, ds.num_frames() / 2, ds.num_frames().saturating_sub(1)] {
@@ -196,37 +196,28 @@ fn mutated_datasets_and_tfrecords_give_errors_not_panics() {
             Ok(())
         });
         match r {
-            Ok(Err(_)) => refused += 1,
-            Ok(Ok(())) => {}
+            Ok(r) => errors += r as usize,
             Err(p) => panic!("{}, mutation {k}: panicked: {p}", files[k % files.len()]),
         }
     }
-    assert!(refused > 60, "{refused} of 600 refused");
+    assert!(errors > 60, "{errors} of 600 refused");
 
-    let src = common::fixtures().join("rlds_tfds");
     let shard = "act_rlds_fixture-train.tfrecord-00000-of-00002";
-    let original = std::fs::read(src.join(shard)).unwrap();
-    let mut refused = 0;
+    let original = std::fs::read(common::fixtures().join("rlds_tfds").join(shard)).unwrap();
+    let mut errors = 0;
     for k in 0..150 {
-        let tmp = tempfile::tempdir().unwrap();
-        let dir = tmp.path().join("rlds");
-        std::fs::create_dir(&dir).unwrap();
-        for e in std::fs::read_dir(&src).unwrap() {
-            let p = e.unwrap().path();
-            std::fs::copy(&p, dir.join(p.file_name().unwrap())).unwrap();
-        }
+        let (tmp, dir) = copy_fixture("rlds_tfds");
         std::fs::write(dir.join(shard), rng.mutate(&original)).unwrap();
         let cfg = act_data::rlds::ImportConfig {
             image_storage: act_data::writer::ImageStorage::Png,
             ..Default::default()
         };
-        match no_panic(|| act_data::rlds::import(&dir, &tmp.path().join("out"), &cfg)) {
-            Ok(Err(_)) => refused += 1,
-            Ok(Ok(_)) => {}
+        match refused(|| act_data::rlds::import(&dir, &tmp.path().join("out"), &cfg)) {
+            Ok(r) => errors += r as usize,
             Err(p) => panic!("TFRecord mutation {k}: panicked: {p}"),
         }
     }
-    assert!(refused > 15, "{refused} of 150 refused");
+    assert!(errors > 15, "{errors} of 150 refused");
 }
 
 /// Found by `cargo run -p act-data --example fuzz -- --seed 7`: its inputs 11055 (a frame

@@ -17,17 +17,18 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use act_data::mutate::{Mutator, no_panic};
+use act_data::mutate::{Mutator, refused};
 
 /// One parser: the file it mutates (inside a copy of `fixture`) and how it reads the copy.
 struct Target {
     name: &'static str,
     fixture: &'static str,
     file: &'static str,
-    read: fn(&Path) -> act_data::Result<()>,
+    /// Reads the copy: its directory and the mutated file in it.
+    read: fn(&Path, &Path) -> act_data::Result<()>,
 }
 
-fn dataset(dir: &Path) -> act_data::Result<()> {
+fn dataset(dir: &Path, _: &Path) -> act_data::Result<()> {
     let ds = act_data::LeRobotDataset::open(dir)?;
     let frames = act_data::sample::DirectFrames::new(&ds, None);
     let cfg = act_data::chunk::ChunkConfig {
@@ -40,7 +41,7 @@ fn dataset(dir: &Path) -> act_data::Result<()> {
     Ok(())
 }
 
-fn rlds(dir: &Path) -> act_data::Result<()> {
+fn rlds(dir: &Path, _: &Path) -> act_data::Result<()> {
     let cfg = act_data::rlds::ImportConfig {
         image_storage: act_data::writer::ImageStorage::Png,
         ..Default::default()
@@ -49,7 +50,7 @@ fn rlds(dir: &Path) -> act_data::Result<()> {
     act_data::rlds::import(dir, &out.path().join("out"), &cfg).map(|_| ())
 }
 
-fn bag(path: &Path) -> act_data::Result<()> {
+fn bag(_: &Path, path: &Path) -> act_data::Result<()> {
     let maps = [
         "/joint_states=observation.state",
         "/cmd=action",
@@ -63,7 +64,7 @@ fn bag(path: &Path) -> act_data::Result<()> {
         .map(|_| ())
 }
 
-fn npz(path: &Path) -> act_data::Result<()> {
+fn npz(_: &Path, path: &Path) -> act_data::Result<()> {
     act_data::numpy::read_npz(path).map(|_| ())
 }
 
@@ -102,25 +103,25 @@ const TARGETS: [Target; 9] = [
         name: "ROS 1 bag",
         fixture: "rosbag/ros1",
         file: "ep_000.bag",
-        read: |d| bag(&d.join("ep_000.bag")),
+        read: bag,
     },
     Target {
         name: "ROS 1 bag (LZ4)",
         fixture: "rosbag/ros1_compressed",
         file: "ep_000.bag",
-        read: |d| bag(&d.join("ep_000.bag")),
+        read: bag,
     },
     Target {
         name: "MCAP (zstd)",
         fixture: "rosbag/mcap",
         file: "ep_001.mcap",
-        read: |d| bag(&d.join("ep_001.mcap")),
+        read: bag,
     },
     Target {
         name: ".npz",
         fixture: "numpy/episodes",
         file: "episode_1.npz",
-        read: |d| npz(&d.join("episode_1.npz")),
+        read: npz,
     },
 ];
 
@@ -172,9 +173,9 @@ fn main() -> anyhow::Result<()> {
         }
         let c = &mut counts[k % TARGETS.len()];
         c.0 += 1;
-        match no_panic(|| (t.read)(&dir)) {
-            Ok(Err(_)) => c.1 += 1,
-            Ok(Ok(())) => {}
+        match refused(|| (t.read)(&dir, &file)) {
+            Ok(true) => c.1 += 1,
+            Ok(false) => {}
             Err(p) => {
                 c.2 += 1;
                 eprintln!("PANIC {} (seed {seed}, input {k}): {p}", t.name);

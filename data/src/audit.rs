@@ -95,6 +95,19 @@ pub struct SourceGap {
     pub frames: Vec<usize>,
 }
 
+impl std::fmt::Display for SourceGap {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "episode {}: dropped frames of `{}`: {} frames ({}), filled in when the streams were resampled",
+            self.episode_index,
+            self.stream,
+            self.frames.len(),
+            crate::clock::runs_text(&self.frames)
+        )
+    }
+}
+
 /// Audits one episode's timestamps (seconds).
 pub fn audit_episode(episode_index: usize, ts: &[f64], cfg: &AuditConfig) -> EpisodeAudit {
     let n = ts.len();
@@ -324,14 +337,7 @@ impl AuditReport {
             );
         }
         for g in &self.source_gaps {
-            let _ = writeln!(
-                s,
-                "episode {}: source `{}` dropped {} frames (filled in) at {}",
-                g.episode_index,
-                g.stream,
-                g.frames.len(),
-                crate::clock::runs_text(&g.frames)
-            );
+            let _ = writeln!(s, "{g}");
         }
         s
     }

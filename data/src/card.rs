@@ -123,14 +123,7 @@ pub fn render(
         let _ = writeln!(s, "- episode {}: {}", a.episode_index, flags.join(", "));
     }
     for g in &audit.source_gaps {
-        let _ = writeln!(
-            s,
-            "- episode {}: dropped frames of `{}`: {} frames ({}), filled in when the streams were resampled",
-            g.episode_index,
-            g.stream,
-            g.frames.len(),
-            crate::clock::runs_text(&g.frames)
-        );
+        let _ = writeln!(s, "- {g}");
     }
     let _ = writeln!(s, "\n## Chunking\n");
     let _ = writeln!(

@@ -59,12 +59,10 @@ impl Mutator {
     }
 }
 
-/// Runs `f` on `input`, reporting a panic as an error message instead of unwinding.
-pub fn no_panic<T>(f: impl FnOnce() -> T) -> Result<T, String> {
-    std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).map_err(|p| {
-        p.downcast_ref::<String>()
-            .cloned()
-            .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
-            .unwrap_or_else(|| "a panic".into())
-    })
+pub use crate::error::no_panic;
+
+/// Runs a parser on a mutated input: `Ok(true)` when it refused the input with an error,
+/// `Ok(false)` when it read it, `Err` with the message when it panicked.
+pub fn refused<T, E>(f: impl FnOnce() -> Result<T, E>) -> Result<bool, String> {
+    no_panic(f).map(|r| r.is_err())
 }

@@ -251,10 +251,7 @@ pub fn read_npz(path: &Path) -> Result<BTreeMap<String, Array>> {
 }
 
 fn is_feature(name: &str) -> bool {
-    name == "action"
-        || name == "observation.state"
-        || name == "observation.environment_state"
-        || name.starts_with("observation.")
+    name == "action" || name.starts_with("observation.")
 }
 
 /// `.npz` files of `dir` in name order.

@@ -17,12 +17,7 @@ use crate::error::{DataError, Result};
 /// files (a dictionary page missing, a negative column length): those panics come back as errors
 /// that name the file.
 pub fn read_parquet(path: &Path) -> Result<RecordBatch> {
-    std::panic::catch_unwind(|| read_parquet_unguarded(path)).unwrap_or_else(|p| {
-        let what = p
-            .downcast_ref::<String>()
-            .cloned()
-            .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
-            .unwrap_or_default();
+    crate::error::no_panic(|| read_parquet_unguarded(path)).unwrap_or_else(|what| {
         Err(DataError::parquet(
             path,
             format!("the file is corrupt (the parquet reader failed: {what})"),

@@ -12,28 +12,34 @@ use act_train::trainer::RunOptions;
 use act_train::{TrainConfig, train};
 use burn::tensor::Device;
 
+/// `episodes` scripted transfer-cube demonstrations from seed 0, state only, into `out`, as the
+/// main job records them.
+fn record_transfer(sim: &mut Sim, out: &Path, episodes: usize) {
+    let rec = record(
+        sim,
+        &RecordConfig {
+            task: Task::TransferCube,
+            episodes,
+            seed: 0,
+            max_attempts: 2 * episodes,
+            keep_failed: false,
+            cameras: vec![],
+            size: (480, 640),
+            quality: Quality::Stock,
+            out: out.to_path_buf(),
+        },
+        None,
+    )
+    .unwrap();
+    assert_eq!(rec.kept, episodes);
+}
+
 #[test]
 fn record_train_rollout() {
     let dir = tempfile::tempdir().unwrap();
     let ds = dir.path().join("demos");
     let mut sim = Sim::start(SimConfig::discover().expect("run evals/setup-sim.sh")).unwrap();
-    let rec = record(
-        &mut sim,
-        &RecordConfig {
-            task: Task::TransferCube,
-            episodes: 3,
-            seed: 0,
-            max_attempts: 6,
-            keep_failed: false,
-            cameras: vec![],
-            size: (480, 640),
-            quality: Quality::Stock,
-            out: ds.clone(),
-        },
-        None,
-    )
-    .unwrap();
-    assert_eq!(rec.kept, 3);
+    record_transfer(&mut sim, &ds, 3);
 
     let cfg_path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/test_tiny.toml");
     let run = dir.path().join("run");
@@ -103,23 +109,7 @@ fn the_main_jobs_recording_passes_validate() {
     let dir = tempfile::tempdir().unwrap();
     let ds = dir.path().join("demos");
     let mut sim = Sim::start(SimConfig::discover().expect("run evals/setup-sim.sh")).unwrap();
-    let rec = record(
-        &mut sim,
-        &RecordConfig {
-            task: Task::TransferCube,
-            episodes: 50,
-            seed: 0,
-            max_attempts: 100,
-            keep_failed: false,
-            cameras: vec![],
-            size: (480, 640),
-            quality: Quality::Stock,
-            out: ds.clone(),
-        },
-        None,
-    )
-    .unwrap();
-    assert_eq!(rec.kept, 50);
+    record_transfer(&mut sim, &ds, 50);
     let dataset = act_data::LeRobotDataset::open(&ds).unwrap();
     let r = act_data::validate::check(&dataset, "action", false).unwrap();
     let widest = r

@@ -8,6 +8,17 @@ fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures")
 }
 
+/// A copy of the `policy_state` checkpoint in `tmp`, for a test to damage.
+fn copy_checkpoint(tmp: &Path) -> PathBuf {
+    let ckpt = tmp.join("ckpt");
+    std::fs::create_dir(&ckpt).unwrap();
+    for e in std::fs::read_dir(fixtures().join("policy_state")).unwrap() {
+        let p = e.unwrap().path();
+        std::fs::copy(&p, ckpt.join(p.file_name().unwrap())).unwrap();
+    }
+    ckpt
+}
+
 fn tensor(path: &Path, key: &str) -> (Vec<usize>, Vec<f32>) {
     act_model::weights::read_safetensors_f32(path)
         .unwrap()
@@ -150,12 +161,7 @@ fn hostile_config_values_are_errors_not_panics() {
     ];
     for (field, value, want) in cases {
         let tmp = tempfile::tempdir().unwrap();
-        let ckpt = tmp.path().join("ckpt");
-        std::fs::create_dir(&ckpt).unwrap();
-        for e in std::fs::read_dir(&src).unwrap() {
-            let p = e.unwrap().path();
-            std::fs::copy(&p, ckpt.join(p.file_name().unwrap())).unwrap();
-        }
+        let ckpt = copy_checkpoint(tmp.path());
         let path = ckpt.join("config.json");
         let mut cfg: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
@@ -182,7 +188,7 @@ fn hostile_config_values_are_errors_not_panics() {
 /// error, never a panic.
 #[test]
 fn mutated_checkpoints_give_errors_not_panics() {
-    use act_data::mutate::{Mutator, no_panic};
+    use act_data::mutate::{Mutator, refused};
     let src = fixtures().join("policy_state");
     let files = [
         "config.json",
@@ -195,28 +201,22 @@ fn mutated_checkpoints_give_errors_not_panics() {
         act_model::weights::read_safetensors_f32(&src.join("predict_input.safetensors")).unwrap();
     let device = burn::tensor::Device::flex();
     let mut rng = Mutator::new(30);
-    let mut refused = 0;
+    let mut errors = 0;
     for k in 0..250 {
         let tmp = tempfile::tempdir().unwrap();
-        let ckpt = tmp.path().join("ckpt");
-        std::fs::create_dir(&ckpt).unwrap();
-        for e in std::fs::read_dir(&src).unwrap() {
-            let p = e.unwrap().path();
-            std::fs::copy(&p, ckpt.join(p.file_name().unwrap())).unwrap();
-        }
+        let ckpt = copy_checkpoint(tmp.path());
         let file = ckpt.join(files[k % files.len()]);
         let bytes = std::fs::read(&file).unwrap();
         std::fs::write(&file, rng.mutate(&bytes)).unwrap();
-        let r = no_panic(|| -> Result<(), act_infer::InferError> {
+        let r = refused(|| -> Result<(), act_infer::InferError> {
             let policy = act_infer::Policy::load(&ckpt, &device)?;
             policy.predict_batch(&batch)?;
             Ok(())
         });
         match r {
-            Ok(Err(_)) => refused += 1,
-            Ok(Ok(())) => {}
+            Ok(r) => errors += r as usize,
             Err(p) => panic!("{}, mutation {k}: panicked: {p}", files[k % files.len()]),
         }
     }
-    assert!(refused > 50, "{refused} of 250 refused");
+    assert!(errors > 50, "{errors} of 250 refused");
 }

@@ -380,10 +380,10 @@ mod tests {
     /// Seeded mutations of the shipped recipes: each parses or gives an error, never a panic.
     #[test]
     fn mutated_recipes_give_errors_not_panics() {
-        use act_data::mutate::{Mutator, no_panic};
+        use act_data::mutate::{Mutator, refused};
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
         let mut rng = Mutator::new(31);
-        let mut refused = 0;
+        let mut errors = 0;
         let mut total = 0;
         for e in std::fs::read_dir(&dir).unwrap() {
             let path = e.unwrap().path();
@@ -393,17 +393,16 @@ mod tests {
             let text = std::fs::read(&path).unwrap();
             for k in 0..300 {
                 let m = String::from_utf8_lossy(&rng.mutate(&text)).into_owned();
-                match no_panic(|| TrainConfig::parse(&m, &path, &[])) {
-                    Ok(Err(_)) => refused += 1,
-                    Ok(Ok(_)) => {}
+                match refused(|| TrainConfig::parse(&m, &path, &[])) {
+                    Ok(r) => errors += r as usize,
                     Err(p) => panic!("{}, mutation {k}: panicked: {p}", path.display()),
                 }
                 total += 1;
             }
         }
         assert!(
-            total > 0 && refused > total / 4,
-            "{refused} of {total} refused"
+            total > 0 && errors > total / 4,
+            "{errors} of {total} refused"
         );
     }
 

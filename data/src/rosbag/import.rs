@@ -79,6 +79,29 @@ pub struct ImportConfig {
 }
 
 impl ImportConfig {
+    /// The config checked (a positive fps, a topic mapped, a positive gap), and the gap in
+    /// seconds that makes a dropped frame.
+    fn checked_max_gap(&self) -> Result<f64> {
+        if !(self.fps > 0.0 && self.fps.is_finite()) {
+            return Err(DataError::Invalid(format!(
+                "--fps {}: expected a positive frequency",
+                self.fps
+            )));
+        }
+        if self.maps.is_empty() {
+            return Err(DataError::Invalid(
+                "no topic is mapped: give --map TOPIC[.FIELD]=FEATURE for each (`act-data topics BAG` lists them)".into(),
+            ));
+        }
+        let gap = self.max_gap.unwrap_or(2.0 / self.fps);
+        if !(gap > 0.0 && gap.is_finite()) {
+            return Err(DataError::Invalid(format!(
+                "--max-gap {gap}: expected a positive number of seconds"
+            )));
+        }
+        Ok(gap)
+    }
+
     pub fn new(fps: f64, maps: Vec<TopicMap>) -> Self {
         Self {
             fps,
@@ -436,7 +459,7 @@ fn decode_frames(
 
 /// Reads one bag and puts its mapped topics on the `cfg.fps` clock, without writing anything.
 pub fn read_episode(path: &Path, cfg: &ImportConfig) -> Result<Episode> {
-    let max_gap = (cfg.max_gap.unwrap_or(2.0 / cfg.fps) * 1e9).round() as i64;
+    let max_gap = (cfg.checked_max_gap()? * 1e9).round() as i64;
     convert_bag(path, cfg, max_gap)
 }
 
@@ -597,23 +620,7 @@ fn check_layout(
 /// Converts every bag of `input` (one bag, or a directory of them) into a LeRobot v3.0 dataset at
 /// `out`.
 pub fn import(input: &Path, out: &Path, cfg: &ImportConfig) -> Result<ImportReport> {
-    if !(cfg.fps > 0.0 && cfg.fps.is_finite()) {
-        return Err(DataError::Invalid(format!(
-            "--fps {}: expected a positive frequency",
-            cfg.fps
-        )));
-    }
-    if cfg.maps.is_empty() {
-        return Err(DataError::Invalid(
-            "no topic is mapped: give --map TOPIC[.FIELD]=FEATURE for each (`act-data topics BAG` lists them)".into(),
-        ));
-    }
-    let max_gap_s = cfg.max_gap.unwrap_or(2.0 / cfg.fps);
-    if !(max_gap_s > 0.0 && max_gap_s.is_finite()) {
-        return Err(DataError::Invalid(format!(
-            "--max-gap {max_gap_s}: expected a positive number of seconds"
-        )));
-    }
+    let max_gap_s = cfg.checked_max_gap()?;
     let max_gap = (max_gap_s * 1e9).round() as i64;
     let bags = bag_paths(input)?;
     let task = cfg.task.clone().unwrap_or_else(|| {
@@ -638,7 +645,6 @@ pub fn import(input: &Path, out: &Path, cfg: &ImportConfig) -> Result<ImportRepo
         mapping: Vec::new(),
         dropped: Vec::new(),
     };
-    let mut storages: Vec<Storage> = Vec::new();
     for path in &bags {
         let name = path
             .file_name()
@@ -708,7 +714,7 @@ pub fn import(input: &Path, out: &Path, cfg: &ImportConfig) -> Result<ImportRepo
         report.episodes += 1;
         report.frames += ep.len;
         report.bags.push(path.clone());
-        storages.push(ep.storage);
+        report.storage.push(ep.storage);
         bar.inc(1);
     }
     bar.finish_and_clear();
@@ -719,7 +725,6 @@ pub fn import(input: &Path, out: &Path, cfg: &ImportConfig) -> Result<ImportRepo
             report.skipped.len()
         )));
     };
-    report.storage = storages;
     w.set_notes(card_notes(&report));
     report.output = w.finish()?;
     Ok(report)
