@@ -580,7 +580,10 @@ mod tests {
             .expect("a rest row");
         let total = p.rows.last().expect("a total row");
         assert_eq!(total.group, TOTAL);
-        assert!((total.ms - 10.0).abs() < 1e-9 && rest.ms <= 10.0 - a.ms - s.ms + 1e-9);
+        // The rest is what the groups leave of the step, never below 0 (with other tests'
+        // kernels in the window the groups can exceed this made-up 10 ms step).
+        assert!((total.ms - 10.0).abs() < 1e-9);
+        assert!(rest.ms >= 0.0 && rest.ms <= (10.0 - a.ms - s.ms).max(0.0) + 1e-9);
     }
 
     #[test]
