@@ -168,7 +168,7 @@ impl Act {
             let device = self.action_head.weight.device();
             let queries = Tensor::zeros([1, c.chunk_size, c.dim_model], &device);
             let query_pos = self.decoder_pos_embed.weight.val().unsqueeze_dim::<3>(0);
-            let (skip, x) = l0.self_attention_block(queries, &query_pos);
+            let (skip, x) = l0.self_attention_block(queries, &query_pos, 1);
             let query = l0.cross_query(&x, &query_pos);
             [skip, x, query]
         });
@@ -277,14 +277,10 @@ impl Act {
         let tokens = Tensor::cat(tokens, 1);
         let pos = Tensor::cat(pos, 1);
         let memory = self.encoder.forward(tokens, Some(&pos), None);
-        let query_pos = self
-            .decoder_pos_embed
-            .weight
-            .val()
-            .unsqueeze_dim::<3>(0)
-            .expand([batch, c.chunk_size, d]);
+        let query_pos = self.decoder_pos_embed.weight.val().unsqueeze_dim::<3>(0);
         let out = match (&self.decoder_prefix, train) {
             (Some([skip, x, query]), false) => {
+                let query_pos = query_pos.expand([batch, c.chunk_size, d]);
                 let b = |t: &Tensor<3>| t.clone().expand([batch, c.chunk_size, d]);
                 self.decoder.forward_from(
                     (b(skip), b(x)),
@@ -295,7 +291,8 @@ impl Act {
                 )
             }
             _ => {
-                let queries = Tensor::zeros([batch, c.chunk_size, d], &device);
+                // One row of zeros per query, broadcast to the batch by the decoder.
+                let queries = Tensor::zeros([1, c.chunk_size, d], &device);
                 self.decoder.forward(queries, &memory, &query_pos, &pos)
             }
         };

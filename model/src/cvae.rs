@@ -79,8 +79,10 @@ impl VaeEncoder {
         let prefix = Tensor::<2, Bool>::full([b, n_prefix], false, &device);
         let mask = Tensor::cat(vec![prefix, action_is_pad], 1);
         let pos = self.pos_enc.val();
-        let out = self.encoder.forward(x, Some(&pos), Some(mask));
-        let cls = out.narrow(1, 0, 1).squeeze_dim::<2>(1);
+        let cls = self
+            .encoder
+            .forward_first(x, Some(&pos), Some(mask), 1)
+            .squeeze_dim::<2>(1);
         let params = linear(&self.latent_output_proj, cls);
         Latent {
             mu: params.clone().narrow(1, 0, self.latent_dim),

@@ -75,10 +75,20 @@ fn attend_projected(
     [key, value]: [Tensor<3>; 2],
     key_padding_mask: Option<Tensor<2, Bool>>,
 ) -> Tensor<3> {
-    let [b, s1, d] = q.dims();
-    let s2 = key.dims()[1];
     let k = project(cpu.map(|c| &c.key), &mha.key, key);
     let v = project(cpu.map(|c| &c.value), &mha.value, value);
+    attend_core(mha, cpu, [q, k, v], key_padding_mask)
+}
+
+/// [`attend`] from the query, key and value already projected.
+fn attend_core(
+    mha: &MultiHeadAttention,
+    cpu: Option<&CpuAttention>,
+    [q, k, v]: [Tensor<3>; 3],
+    key_padding_mask: Option<Tensor<2, Bool>>,
+) -> Tensor<3> {
+    let [b, s1, d] = q.dims();
+    let s2 = k.dims()[1];
     if let Some(context) = attention(mha, [&q, &k, &v], key_padding_mask.as_ref()) {
         return project(cpu.map(|c| &c.output), &mha.output, context);
     }
@@ -199,7 +209,24 @@ impl EncoderLayer {
         pos: Option<&Tensor<3>>,
         key_padding_mask: Option<Tensor<2, Bool>>,
     ) -> Tensor<3> {
-        let skip = x.clone();
+        self.forward_rows(x, pos, key_padding_mask, None)
+    }
+
+    /// The layer's output for its first `rows` tokens only (all of them with `None`): every
+    /// token is a key and a value, but after the attention each token goes its own way, so the
+    /// others' queries, feed-forward and norms are work whose result no one reads.
+    fn forward_rows(
+        &self,
+        x: Tensor<3>,
+        pos: Option<&Tensor<3>>,
+        key_padding_mask: Option<Tensor<2, Bool>>,
+        rows: Option<usize>,
+    ) -> Tensor<3> {
+        let first = |t: Tensor<3>| match rows {
+            Some(n) => t.narrow(1, 0, n),
+            None => t,
+        };
+        let skip = first(x.clone());
         let x = if self.pre_norm {
             layer_norm(&self.norm1, x)
         } else {
@@ -209,7 +236,7 @@ impl EncoderLayer {
         let context = attend(
             &self.self_attn,
             self.cpu_attn.as_ref(),
-            [qk.clone(), qk, x],
+            [first(qk.clone()), qk, x],
             key_padding_mask,
         );
         let x = residual_dropout(skip, &self.dropout1, context);
@@ -255,13 +282,43 @@ impl Encoder {
 
     pub fn forward(
         &self,
-        mut x: Tensor<3>,
+        x: Tensor<3>,
         pos: Option<&Tensor<3>>,
         key_padding_mask: Option<Tensor<2, Bool>>,
     ) -> Tensor<3> {
-        for l in &self.layers {
-            x = l.forward(x, pos, key_padding_mask.clone());
+        self.forward_rows(x, pos, key_padding_mask, None)
+    }
+
+    /// [`Self::forward`]'s output for the first `rows` tokens: the last layer computes only
+    /// theirs (the CVAE encoder reads its cls token alone; this is a fifth of a state-only
+    /// training step's work that LeRobot does and drops).
+    pub fn forward_first(
+        &self,
+        x: Tensor<3>,
+        pos: Option<&Tensor<3>>,
+        key_padding_mask: Option<Tensor<2, Bool>>,
+        rows: usize,
+    ) -> Tensor<3> {
+        self.forward_rows(x, pos, key_padding_mask, Some(rows))
+    }
+
+    fn forward_rows(
+        &self,
+        mut x: Tensor<3>,
+        pos: Option<&Tensor<3>>,
+        key_padding_mask: Option<Tensor<2, Bool>>,
+        rows: Option<usize>,
+    ) -> Tensor<3> {
+        let last = self.layers.len().saturating_sub(1);
+        for (i, l) in self.layers.iter().enumerate() {
+            let rows = if i == last { rows } else { None };
+            x = l.forward_rows(x, pos, key_padding_mask.clone(), rows);
         }
+        let x = match (rows, self.layers.is_empty()) {
+            // No layer to take the rows: take them here.
+            (Some(n), true) => x.narrow(1, 0, n),
+            _ => x,
+        };
         match &self.norm {
             Some(n) => layer_norm(n, x),
             None => x,
@@ -311,11 +368,16 @@ impl DecoderLayer {
         self.ff.pack_for_cpu()
     }
 
-    /// The self-attention block: `(skip, x)` for the cross-attention block.
+    /// The self-attention block: `(skip, x)` for the cross-attention block, `batch` wide. `x`
+    /// and `query_pos` may be one wide: the first layer's input is zeros for every observation,
+    /// so its projections are computed once and broadcast to the batch, where the attention
+    /// weights' dropout makes the observations differ (LeRobot projects the same rows `batch`
+    /// times).
     pub fn self_attention_block(
         &self,
         x: Tensor<3>,
         query_pos: &Tensor<3>,
+        batch: usize,
     ) -> (Tensor<3>, Tensor<3>) {
         let skip = x.clone();
         let x = if self.pre_norm {
@@ -324,7 +386,17 @@ impl DecoderLayer {
             x
         };
         let qk = with_pos(&x, Some(query_pos));
-        let context = attend(&self.self_attn, None, [qk.clone(), qk, x], None);
+        let mha = &self.self_attn;
+        let widen = |t: Tensor<3>| match t.dims() {
+            [b, s, d] if b != batch => t.expand([batch, s, d]),
+            _ => t,
+        };
+        let qkv = [
+            widen(project(None, &mha.query, qk.clone())),
+            widen(project(None, &mha.key, qk)),
+            widen(project(None, &mha.value, x)),
+        ];
+        let context = attend_core(mha, None, qkv, None);
         let x = residual_dropout(skip, &self.dropout1, context);
         if self.pre_norm {
             (x.clone(), layer_norm(&self.norm2, x))
@@ -386,7 +458,7 @@ impl DecoderLayer {
         query_pos: &Tensor<3>,
         memory_pos: &Tensor<3>,
     ) -> Tensor<3> {
-        let sa = self.self_attention_block(x, query_pos);
+        let sa = self.self_attention_block(x, query_pos, memory.dims()[0]);
         self.cross_attention_blocks(sa, None, memory, query_pos, memory_pos)
     }
 }
@@ -408,6 +480,7 @@ impl Decoder {
         }
     }
 
+    /// `x` and `query_pos` may be one wide, then broadcast to the memory's batch.
     pub fn forward(
         &self,
         x: Tensor<3>,
@@ -415,10 +488,14 @@ impl Decoder {
         query_pos: &Tensor<3>,
         memory_pos: &Tensor<3>,
     ) -> Tensor<3> {
+        let [batch, _, _] = memory.dims();
         match self.layers.first() {
-            None => layer_norm(&self.norm, x),
+            None => {
+                let [_, s, d] = x.dims();
+                layer_norm(&self.norm, x.expand([batch, s, d]))
+            }
             Some(l0) => {
-                let first = l0.self_attention_block(x, query_pos);
+                let first = l0.self_attention_block(x, query_pos, batch);
                 self.forward_from(first, None, memory, query_pos, memory_pos)
             }
         }
@@ -448,5 +525,78 @@ impl Decoder {
             x = l.forward(x, memory, query_pos, memory_pos);
         }
         layer_norm(&self.norm, x)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::ActFeatures;
+    use burn::tensor::{Distribution, TensorData};
+
+    fn vals<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().try_into_vec::<f32>().unwrap()
+    }
+
+    fn max_err(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()))
+    }
+
+    /// `forward_first` is `forward` and then the first rows, in the output and in every
+    /// gradient, post-norm and pre-norm, with padded keys: the rows it leaves out reach nothing.
+    #[test]
+    fn the_first_rows_alone_match_the_whole_encoder() {
+        let device = Device::flex().autodiff();
+        for pre_norm in [false, true] {
+            let mut c = ActConfig::new(ActFeatures {
+                state_dim: Some(3),
+                env_state_dim: None,
+                cameras: vec![],
+                action_dim: 2,
+            });
+            (c.dim_model, c.n_heads, c.dim_feedforward) = (16, 2, 24);
+            (c.dropout, c.pre_norm) = (0.0, pre_norm);
+            let encoder = Encoder::new(&c, 2, &device);
+            let (b, s, d) = (2, 7, 16);
+            let x = Tensor::<3>::random([b, s, d], Distribution::Normal(0.0, 1.0), &device)
+                .require_grad();
+            let pos = Tensor::<3>::random([1, s, d], Distribution::Normal(0.0, 1.0), &device);
+            let pad: Vec<bool> = (0..b * s).map(|i| i % s >= s - 1 - i / s).collect();
+            let mask = Tensor::<2, Bool>::from_data(TensorData::new(pad, [b, s]), &device);
+            // A weighted sum, so every output element's gradient differs.
+            let w = Tensor::<3>::random([b, 1, d], Distribution::Normal(0.0, 1.0), &device);
+            let run = |out: Tensor<3>| {
+                let grads = (out.clone() * w.clone()).sum().backward();
+                let last = &encoder.layers[1];
+                let g = |t: Tensor<2>| vals(t.grad(&grads).expect("a gradient"));
+                (
+                    vals(out),
+                    vals(x.grad(&grads).expect("a gradient")),
+                    [
+                        g(last.self_attn.query.weight.val()),
+                        g(last.self_attn.key.weight.val()),
+                        g(last.self_attn.value.weight.val()),
+                        g(last.ff.linear1.weight.val()),
+                        g(encoder.layers[0].ff.linear2.weight.val()),
+                    ],
+                )
+            };
+            let whole = run(encoder
+                .forward(x.clone(), Some(&pos), Some(mask.clone()))
+                .narrow(1, 0, 1));
+            let first = run(encoder.forward_first(x.clone(), Some(&pos), Some(mask.clone()), 1));
+            assert!(
+                max_err(&whole.0, &first.0) < 1e-6,
+                "pre_norm {pre_norm}: outputs"
+            );
+            assert!(
+                max_err(&whole.1, &first.1) < 1e-5,
+                "pre_norm {pre_norm}: dx"
+            );
+            for (i, (a, b)) in whole.2.iter().zip(&first.2).enumerate() {
+                assert!(max_err(a, b) < 1e-5, "pre_norm {pre_norm}: gradient {i}");
+            }
+        }
     }
 }

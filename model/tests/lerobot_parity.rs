@@ -229,7 +229,56 @@ fn check_case(case: &str) {
     .iter()
     .flat_map(|l| lin_t(l))
     .collect();
+    let g2 = |t: Tensor<2>| values(t.grad(&grads).expect("has a gradient"));
+    let vae = model.vae.as_ref().unwrap();
+    let vae1 = &vae.encoder.layers[1];
+    let vae1_packed: Vec<f32> = [
+        &vae1.self_attn.query,
+        &vae1.self_attn.key,
+        &vae1.self_attn.value,
+    ]
+    .iter()
+    .flat_map(|l| lin_t(l))
+    .collect();
+    let dec0 = &model.decoder.layers[0].self_attn;
+    let dec0_bias: Vec<f32> = [&dec0.query, &dec0.key, &dec0.value]
+        .iter()
+        .flat_map(|l| g1(l.bias.as_ref().unwrap().val()))
+        .collect();
     let checks: Vec<(&str, Vec<f32>)> = vec![
+        ("model.decoder.layers.0.self_attn.in_proj_bias", dec0_bias),
+        (
+            "model.decoder_pos_embed.weight",
+            g2(model.decoder_pos_embed.weight.val()),
+        ),
+        (
+            "model.vae_encoder.layers.0.linear1.weight",
+            lin_t(&vae.encoder.layers[0].ff.linear1),
+        ),
+        (
+            "model.vae_encoder.layers.1.self_attn.in_proj_weight",
+            vae1_packed,
+        ),
+        (
+            "model.vae_encoder.layers.1.self_attn.out_proj.weight",
+            lin_t(&vae1.self_attn.output),
+        ),
+        (
+            "model.vae_encoder.layers.1.linear2.weight",
+            lin_t(&vae1.ff.linear2),
+        ),
+        (
+            "model.vae_encoder.layers.1.norm1.weight",
+            g1(vae1.norm1.gamma.val()),
+        ),
+        (
+            "model.vae_encoder.layers.1.norm2.bias",
+            g1(vae1.norm2.beta.as_ref().unwrap().val()),
+        ),
+        (
+            "model.vae_encoder_cls_embed.weight",
+            g2(vae.cls_embed.weight.val()),
+        ),
         ("model.action_head.weight", lin_t(&model.action_head)),
         (
             "model.encoder.layers.0.linear1.weight",

@@ -36,6 +36,20 @@ GRADS = [
     "model.decoder.layers.0.multihead_attn.out_proj.weight",
     "model.vae_encoder_latent_output_proj.weight",
     "model.encoder_latent_input_proj.bias",
+    # The CVAE encoder's last layer computes the cls token's output only: its query, key and
+    # value projections, feed-forward and norms all reach the loss through that token.
+    "model.vae_encoder.layers.0.linear1.weight",
+    "model.vae_encoder.layers.1.self_attn.in_proj_weight",
+    "model.vae_encoder.layers.1.self_attn.out_proj.weight",
+    "model.vae_encoder.layers.1.linear2.weight",
+    "model.vae_encoder.layers.1.norm1.weight",
+    "model.vae_encoder.layers.1.norm2.bias",
+    "model.vae_encoder_cls_embed.weight",
+    # The first decoder layer's self-attention projects its zero input once for the batch (the
+    # positions reach the loss through its query and key; its out_proj has a zero gradient here,
+    # as the value is the zero-initialised bias).
+    "model.decoder.layers.0.self_attn.in_proj_bias",
+    "model.decoder_pos_embed.weight",
 ]
 
 
