@@ -19,6 +19,8 @@ pub enum DataError {
     },
     #[error("{path}: cannot read parquet: {message}")]
     Parquet { path: PathBuf, message: String },
+    #[error("{path}: cannot write parquet: {message}")]
+    ParquetWrite { path: PathBuf, message: String },
     /// A file parsed, but a field in it is missing or disagrees with what was expected.
     #[error("{path}: field `{field}`: {message}")]
     Field {
@@ -93,6 +95,29 @@ impl DataError {
             message: message.to_string(),
         }
     }
+
+    pub fn parquet_write(path: impl Into<PathBuf>, message: impl ToString) -> Self {
+        Self::ParquetWrite {
+            path: path.into(),
+            message: message.to_string(),
+        }
+    }
+}
+
+/// An error and its causes in one line, each cause once: our errors already print their
+/// source (`PATH: No space left on device`), which a plain walk of the chain would repeat.
+pub fn report(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut out = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        let text = c.to_string();
+        if !out.contains(&text) {
+            out.push_str(": ");
+            out.push_str(&text);
+        }
+        cause = c.source();
+    }
+    out
 }
 
 /// Reads a JSON file into `T`, with errors that name the file.
@@ -106,12 +131,15 @@ pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &std::path::Path) 
 
 /// Writes `bytes` to `path` through a temporary file in the same directory and a rename, so a
 /// crash never leaves a half-written file behind.
-pub(crate) fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
+pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
     let dir = path.parent().unwrap_or(std::path::Path::new("."));
     std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
     let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(|e| DataError::io(dir, e))?;
-    tmp.write_all(bytes).map_err(|e| DataError::io(path, e))?;
+    // The file's own error (tempfile's Write adds its temporary name to it).
+    tmp.as_file_mut()
+        .write_all(bytes)
+        .map_err(|e| DataError::io(path, e))?;
     readable(tmp.as_file());
     tmp.persist(path)
         .map_err(|e| DataError::io(path, e.error))?;

@@ -40,6 +40,7 @@ pub mod sample;
 pub mod stats;
 pub mod synthetic;
 pub mod table;
+pub mod tmpfs;
 pub mod validate;
 pub mod video;
 pub mod writer;

@@ -22,6 +22,30 @@ pub fn register_font() {
     });
 }
 
+/// Draws the PNG `out` through `draw`, which gets the file to draw into: a temporary one beside
+/// `out`, renamed to it once drawn. plotters writes its image in place, so on a full disk it
+/// would leave a half-written PNG; here it leaves the old one, or none.
+pub fn draw_png<E: From<DataError>>(
+    out: &Path,
+    draw: impl FnOnce(&Path) -> std::result::Result<(), E>,
+) -> std::result::Result<(), E> {
+    let dir = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+    let file = tempfile::Builder::new()
+        .prefix(".")
+        .suffix(".png")
+        .tempfile_in(dir)
+        .map_err(|e| DataError::io(dir, e))?;
+    crate::error::readable(file.as_file());
+    let tmp = file.into_temp_path();
+    draw(&tmp)?;
+    tmp.persist(out).map_err(|e| DataError::io(out, e.error))?;
+    Ok(())
+}
+
 fn plot_err(path: &Path, e: impl std::fmt::Display) -> DataError {
     DataError::Image {
         path: path.to_path_buf(),
@@ -51,6 +75,20 @@ pub fn plot_chunks(
     key: &str,
     out: &Path,
 ) -> Result<()> {
+    draw_png(out, |file| {
+        draw_chunks(ds, frames, [episode, chunks, chunk_size], key, out, file)
+    })
+}
+
+/// [`plot_chunks`] into `file` (`out` names the plot in errors).
+fn draw_chunks(
+    ds: &LeRobotDataset,
+    frames: &dyn FrameSource,
+    [episode, chunks, chunk_size]: [usize; 3],
+    key: &str,
+    out: &Path,
+    file: &Path,
+) -> Result<()> {
     register_font();
     let ep = ds.episodes.get(episode).ok_or_else(|| {
         DataError::Invalid(format!(
@@ -68,7 +106,7 @@ pub fn plot_chunks(
     let thumb_h = if cams.is_empty() { 0 } else { 160u32 };
     let width = 1400u32;
     let height = 60 + thumb_h * cams.len() as u32 + panel_h * nrows as u32;
-    let root = BitMapBackend::new(out, (width, height)).into_drawing_area();
+    let root = BitMapBackend::new(file, (width, height)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| plot_err(out, e))?;
     let (title, rest) = root.split_vertically(50);
     title

@@ -328,9 +328,10 @@ pub fn write_parquet(path: &Path, batch: &RecordBatch) -> Result<()> {
         batch.schema(),
         Some(props),
     )
-    .map_err(|e| DataError::parquet(path, e))?;
-    w.write(batch).map_err(|e| DataError::parquet(path, e))?;
-    w.close().map_err(|e| DataError::parquet(path, e))?;
+    .map_err(|e| DataError::parquet_write(path, e))?;
+    w.write(batch)
+        .map_err(|e| DataError::parquet_write(path, e))?;
+    w.close().map_err(|e| DataError::parquet_write(path, e))?;
     tmp.persist(path)
         .map_err(|e| DataError::io(path, e.error))?;
     Ok(())

@@ -505,11 +505,11 @@ impl DatasetWriter {
             .ok_or_else(|| DataError::Invalid("no data shard".into()))?;
         s.writer
             .write(batch)
-            .map_err(|e| DataError::parquet(&s.path, e))?;
+            .map_err(|e| DataError::parquet_write(&s.path, e))?;
         // One row group per episode, as LeRobot's writer does; also makes bytes_written current.
         s.writer
             .flush()
-            .map_err(|e| DataError::parquet(&s.path, e))?;
+            .map_err(|e| DataError::parquet_write(&s.path, e))?;
         s.frames += n;
         Ok((s.chunk, s.file))
     }
@@ -528,7 +528,7 @@ impl DatasetWriter {
             .set_compression(parquet::basic::Compression::SNAPPY)
             .build();
         let writer = ArrowWriter::try_new(f, self.schema.clone(), Some(props))
-            .map_err(|e| DataError::parquet(&path, e))?;
+            .map_err(|e| DataError::parquet_write(&path, e))?;
         self.data = Some(DataShard {
             chunk,
             file,
@@ -543,7 +543,7 @@ impl DatasetWriter {
         if let Some(s) = self.data.take() {
             s.writer
                 .close()
-                .map_err(|e| DataError::parquet(&s.path, e))?;
+                .map_err(|e| DataError::parquet_write(&s.path, e))?;
         }
         Ok(())
     }

@@ -332,3 +332,213 @@ fn topics_and_rosbag_convert_through_the_command() {
         serde_json::json!([3])
     );
 }
+
+/// Bytes under `path` (a file or a directory tree).
+fn bytes_under(path: &std::path::Path) -> u64 {
+    if path.is_dir() {
+        std::fs::read_dir(path)
+            .unwrap()
+            .map(|e| bytes_under(&e.unwrap().path()))
+            .sum()
+    } else {
+        std::fs::metadata(path).map(|m| m.len()).unwrap_or(0)
+    }
+}
+
+/// Runs one act-data command whose output is `out` (its path inside `{dir}`), three ways:
+/// onto a roomy disk (to learn the output's size), onto a full tmpfs with half that size free,
+/// and onto the same tmpfs once the space is freed. On the full disk it must fail, say "no space
+/// left" and name a path on that disk, and leave nothing behind; with space it must succeed.
+fn full_disk_loses_nothing(what: &str, args: &[&str], out: &str) {
+    let roomy = tempfile::tempdir().unwrap();
+    let run = |dir: &std::path::Path| {
+        let args: Vec<String> = args
+            .iter()
+            .map(|a| a.replace("{dir}", dir.to_str().unwrap()))
+            .collect();
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        act_data(&args)
+    };
+    let ok = run(roomy.path());
+    assert!(
+        ok.status.success(),
+        "{what}: {}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    let size = bytes_under(&roomy.path().join(out));
+    assert!(size > 0, "{what}: wrote nothing");
+    let Some(fs) = act_data::tmpfs::Tmpfs::mount(size * 2 + (1 << 20)) else {
+        return;
+    };
+    let filler = fs.fill(size / 2).unwrap();
+    let full = run(fs.path());
+    let err = String::from_utf8_lossy(&full.stderr);
+    assert!(!full.status.success(), "{what}: succeeded on a full disk");
+    assert!(
+        act_data::tmpfs::says_disk_full(&err) && err.contains(fs.path().to_str().unwrap()),
+        "{what}: the error must name the path and the full disk: {err}"
+    );
+    assert_eq!(
+        err.matches("os error 28").count(),
+        1,
+        "{what}: the cause is said once: {err}"
+    );
+    assert_eq!(
+        fs.contents(),
+        Vec::<PathBuf>::new(),
+        "{what}: left behind on the full disk"
+    );
+    std::fs::remove_file(filler).unwrap();
+    let freed = run(fs.path());
+    assert!(
+        freed.status.success(),
+        "{what}, with the space freed: {}",
+        String::from_utf8_lossy(&freed.stderr)
+    );
+    assert!(bytes_under(&fs.path().join(out)) > 0);
+}
+
+/// Every importer, the RLDS export, the fixed copies of validate and audit, and the sample and
+/// plot files, onto a real full filesystem (a tmpfs; skipped where mounting is not allowed).
+#[test]
+fn a_full_disk_fails_every_writer_cleanly() {
+    let fx = |name: &str| fixture(name).to_str().unwrap().to_string();
+    let (aloha, rlds, bag, npz, mixed, state) = (
+        fx("aloha_hdf5"),
+        fx("rlds_tfds"),
+        fx("rosbag/ros2_sqlite3/ep_000"),
+        fx("numpy/episodes"),
+        fx("v30_mixed"),
+        fx("v30_state"),
+    );
+    // audit writes its report beside the dataset: a copy, not the fixture.
+    let (_t, audited) = copy("v30_mixed");
+    let audited = audited.to_str().unwrap();
+    let cases: Vec<(&str, Vec<&str>, &str)> = vec![
+        (
+            "convert --from aloha-hdf5",
+            vec!["convert", "--from", "aloha-hdf5", &aloha, "{dir}/ds"],
+            "ds",
+        ),
+        (
+            "convert --from rlds",
+            vec!["convert", "--from", "rlds", &rlds, "{dir}/ds", "--png"],
+            "ds",
+        ),
+        (
+            "convert --from rosbag",
+            vec![
+                "convert",
+                "--from",
+                "rosbag",
+                &bag,
+                "{dir}/ds",
+                "--fps",
+                "50",
+                "--map",
+                "/joint_states=observation.state",
+                "--map",
+                "/cmd=action",
+            ],
+            "ds",
+        ),
+        (
+            "convert --from numpy",
+            vec![
+                "convert",
+                "--from",
+                "numpy",
+                &npz,
+                "{dir}/ds",
+                "--fps",
+                "10",
+                "--map",
+                "qpos=observation.state",
+            ],
+            "ds",
+        ),
+        (
+            "export --to rlds",
+            vec!["export", "--to", "rlds", &mixed, "{dir}/rlds"],
+            "rlds",
+        ),
+        (
+            "validate --fix --clip",
+            vec!["validate", &state, "--fix", "{dir}/fixed", "--clip", "3"],
+            "fixed",
+        ),
+        (
+            "audit --fix",
+            vec!["audit", audited, "--fix", "{dir}/fixed", "--resample", "10"],
+            "fixed",
+        ),
+        (
+            "sample",
+            vec![
+                "sample",
+                &mixed,
+                "--index",
+                "3",
+                "--out",
+                "{dir}/s.safetensors",
+            ],
+            "s.safetensors",
+        ),
+        (
+            "plot",
+            vec!["plot", &mixed, "--episode", "0", "--out", "{dir}/p.png"],
+            "p.png",
+        ),
+    ];
+    for (what, args, out) in cases {
+        full_disk_loses_nothing(what, &args, out);
+    }
+}
+
+/// Statistics written into a dataset on a full disk: the error names meta/stats.json and the
+/// disk, and the dataset keeps its old statistics and still opens.
+#[test]
+fn stats_on_a_full_disk_keep_the_old_ones() {
+    let Some(fs) = act_data::tmpfs::Tmpfs::mount(8 << 20) else {
+        return;
+    };
+    let ds = fs.path().join("v30_state");
+    let st = Command::new("cp")
+        .arg("-r")
+        .arg(fixture("v30_state"))
+        .arg(&ds)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let stats = ds.join("meta/stats.json");
+    let old = std::fs::read(&stats).unwrap();
+    // Stale statistics, so that the new ones differ and must be written in full.
+    std::fs::write(
+        &stats,
+        String::from_utf8(old.clone()).unwrap().replace("0.", "1."),
+    )
+    .unwrap();
+    let stale = std::fs::read(&stats).unwrap();
+    fs.fill(0).unwrap();
+    let out = act_data(&["stats", ds.to_str().unwrap(), "--write"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success(),
+        "stats --write succeeded on a full disk"
+    );
+    assert!(
+        act_data::tmpfs::says_disk_full(&err) && err.contains("stats.json"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(&stats).unwrap(), stale);
+    let before: Vec<_> = std::fs::read_dir(ds.join("meta"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert!(
+        before.iter().all(|n| !n.to_string_lossy().starts_with('.')),
+        "a temp file left in meta/: {before:?}"
+    );
+    let info = act_data(&["info", ds.to_str().unwrap()]);
+    assert!(info.status.success());
+}

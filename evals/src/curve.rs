@@ -78,6 +78,17 @@ pub fn plot_curve(
     title: &str,
     out: &Path,
 ) -> Result<(), EvalError> {
+    act_data::plot::draw_png(out, |file| draw_curve(points, task, title, out, file))
+}
+
+/// [`plot_curve`] into `file` (`out` names the plot in errors).
+fn draw_curve(
+    points: &[CurvePoint],
+    task: Task,
+    title: &str,
+    out: &Path,
+    file: &Path,
+) -> Result<(), EvalError> {
     act_data::plot::register_font();
     let err = |e: &dyn std::fmt::Display| {
         EvalError::Invalid(format!("{}: curve plot: {e}", out.display()))
@@ -87,7 +98,7 @@ pub fn plot_curve(
         .map(|p| p.train_minutes)
         .fold(1.0_f64, f64::max)
         * 1.05;
-    let root = BitMapBackend::new(out, (900, 520)).into_drawing_area();
+    let root = BitMapBackend::new(file, (900, 520)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let mut c = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 20))

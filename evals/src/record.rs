@@ -323,5 +323,5 @@ fn write_provenance(dataset: &Path, cfg: &RecordConfig, r: &RecordReport) -> Res
         "report": r,
     });
     let text = serde_json::to_string_pretty(&v).map_err(|e| EvalError::Invalid(e.to_string()))?;
-    std::fs::write(&p, text).map_err(|e| EvalError::io(&p, e))
+    Ok(act_data::error::write_atomic(&p, text.as_bytes())?)
 }

@@ -248,7 +248,7 @@ pub fn rollout(
     let json =
         serde_json::to_string_pretty(&report).map_err(|e| EvalError::Invalid(e.to_string()))?;
     let p = cfg.out.join("eval.json");
-    std::fs::write(&p, json).map_err(|e| EvalError::io(&p, e))?;
+    act_data::error::write_atomic(&p, json.as_bytes())?;
     plot_summary(&report, &cfg.out.join("summary.png"))?;
     Ok(report)
 }
@@ -276,10 +276,15 @@ impl Fnv {
 
 /// Stage rates as bars, and each episode's maximum reward.
 pub fn plot_summary(r: &RolloutReport, out: &Path) -> Result<(), EvalError> {
+    act_data::plot::draw_png(out, |file| draw_summary(r, out, file))
+}
+
+/// [`plot_summary`] into `file` (`out` names the plot in errors).
+fn draw_summary(r: &RolloutReport, out: &Path, file: &Path) -> Result<(), EvalError> {
     act_data::plot::register_font();
     let err =
         |e: &dyn std::fmt::Display| EvalError::Invalid(format!("{}: plot: {e}", out.display()));
-    let root = BitMapBackend::new(out, (1000, 420)).into_drawing_area();
+    let root = BitMapBackend::new(file, (1000, 420)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let mode = &r.execution;
     // The headline spans the figure: in the left panel's caption it was cut at both ends.

@@ -112,3 +112,90 @@ fn remote_rollout_matches_in_process() {
         "five seeds, five different action sequences"
     );
 }
+
+/// Files (not directories) under `dir`.
+fn files_under(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            out.extend(files_under(&p));
+        } else if p.file_name().is_some_and(|n| n != "filler") {
+            out.push(p);
+        }
+    }
+    out
+}
+
+/// An eval report and its video onto a full disk (a real tmpfs; skipped where mounting is not
+/// allowed): the rollout fails naming the path and the full disk, and every file it leaves is
+/// whole (no half-written report, video or plot); with the space freed it writes them all.
+#[test]
+fn a_full_disk_leaves_no_half_written_report_or_video() {
+    let ckpt = checkpoint();
+    let run = |out: &Path| {
+        Command::new(env!("CARGO_BIN_EXE_act-eval"))
+            .args(["rollout", "--task", "transfer_cube", "--episodes", "1"])
+            .args(["--max-steps", "30", "--videos", "1", "--checkpoint"])
+            .arg(&ckpt)
+            .arg("--out")
+            .arg(out)
+            .stdout(Stdio::null())
+            .output()
+            .unwrap()
+    };
+    let roomy = tempfile::tempdir().unwrap();
+    let ok = run(roomy.path());
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    let written = files_under(roomy.path());
+    assert!(written.iter().any(|p| p.ends_with("eval.json")));
+    assert!(
+        written
+            .iter()
+            .any(|p| p.extension().is_some_and(|e| e == "mp4"))
+    );
+    let size: u64 = written
+        .iter()
+        .map(|p| std::fs::metadata(p).unwrap().len())
+        .sum();
+    let Some(fs) = act_data::tmpfs::Tmpfs::mount(size * 2 + (1 << 20)) else {
+        return;
+    };
+    let out = fs.path().join("eval");
+    let filler = fs.fill(size / 2).unwrap();
+    let full = run(&out);
+    let err = String::from_utf8_lossy(&full.stderr);
+    assert!(
+        !full.status.success(),
+        "the rollout succeeded on a full disk"
+    );
+    assert!(
+        act_data::tmpfs::says_disk_full(&err) && err.contains(fs.path().to_str().unwrap()),
+        "the error must name the path and the full disk: {err}"
+    );
+    // What was written before the disk filled is whole: a report that parses, files that are
+    // byte for byte the roomy run's (the rollout is seeded).
+    for p in files_under(fs.path()) {
+        let rel = p.strip_prefix(&out).unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        if rel.extension().is_some_and(|e| e == "json") {
+            serde_json::from_slice::<serde_json::Value>(&bytes)
+                .unwrap_or_else(|e| panic!("{}: half-written: {e}", p.display()));
+        } else {
+            let want = std::fs::read(roomy.path().join(rel)).unwrap();
+            assert!(bytes == want, "{}: half-written", p.display());
+        }
+    }
+    std::fs::remove_file(filler).unwrap();
+    let freed = run(&out);
+    assert!(
+        freed.status.success(),
+        "{}",
+        String::from_utf8_lossy(&freed.stderr)
+    );
+    assert!(out.join("eval.json").is_file() && out.join("summary.png").is_file());
+}

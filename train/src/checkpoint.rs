@@ -67,7 +67,7 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
 
 fn write_json(path: &Path, v: &Value) -> Result<(), TrainError> {
     let text = serde_json::to_string_pretty(v).map_err(|e| TrainError::Invalid(e.to_string()))?;
-    std::fs::write(path, text).map_err(io(path))
+    Ok(act_data::error::write_atomic(path, text.as_bytes())?)
 }
 
 /// LeRobot's ACT config.json for this policy.
@@ -227,21 +227,12 @@ pub fn save(root: &Path, p: &CheckpointParts) -> Result<PathBuf, TrainError> {
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
     }
-    std::fs::create_dir_all(tmp.join("training_state")).map_err(io(&tmp))?;
-    write_json(
-        &tmp.join("config.json"),
-        &lerobot_config(p.config, p.features, p.train),
-    )?;
-    p.model.save_lerobot(&tmp.join("model.safetensors"))?;
-    write_processors(&tmp, p.features)?;
-    let toml = p.train.to_toml()?;
-    std::fs::write(tmp.join("train_config.toml"), toml).map_err(io(&tmp))?;
-    p.optim
-        .save(&tmp.join("training_state/optimizer.safetensors"))?;
-    write_json(
-        &tmp.join("training_state/state.json"),
-        &serde_json::to_value(p.state).map_err(|e| TrainError::State(e.to_string()))?,
-    )?;
+    if let Err(e) = write_parts(&tmp, p) {
+        // A full disk, most often: the half-written copy goes (it would hold the space the next
+        // try needs); the checkpoints before it and `last` are untouched.
+        let _ = std::fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
     let dst = root.join(&name);
     if dst.exists() {
         // A rerun of the same step replaces it: move the old one aside first.
@@ -255,6 +246,26 @@ pub fn save(root: &Path, p: &CheckpointParts) -> Result<PathBuf, TrainError> {
     }
     point_last(root, &name)?;
     Ok(dst)
+}
+
+/// Every file of a checkpoint, into the directory `dir`.
+fn write_parts(dir: &Path, p: &CheckpointParts) -> Result<(), TrainError> {
+    std::fs::create_dir_all(dir.join("training_state")).map_err(io(dir))?;
+    write_json(
+        &dir.join("config.json"),
+        &lerobot_config(p.config, p.features, p.train),
+    )?;
+    p.model.save_lerobot(&dir.join("model.safetensors"))?;
+    write_processors(dir, p.features)?;
+    let toml = p.train.to_toml()?;
+    let path = dir.join("train_config.toml");
+    std::fs::write(&path, toml).map_err(io(&path))?;
+    p.optim
+        .save(&dir.join("training_state/optimizer.safetensors"))?;
+    write_json(
+        &dir.join("training_state/state.json"),
+        &serde_json::to_value(p.state).map_err(|e| TrainError::State(e.to_string()))?,
+    )
 }
 
 fn point_last(root: &Path, name: &str) -> Result<(), TrainError> {

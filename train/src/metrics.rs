@@ -56,9 +56,10 @@ impl MetricsLog {
                 if !text.is_empty() {
                     text.push('\n');
                 }
-                std::fs::write(path, text).map_err(|e| TrainError::io(path, e))?;
+                // Through a temporary file: on a full disk the old lines stay.
+                act_data::error::write_atomic(path, text.as_bytes())?;
             }
-            None => std::fs::write(path, "").map_err(|e| TrainError::io(path, e))?,
+            None => act_data::error::write_atomic(path, b"")?,
         }
         let file = std::fs::OpenOptions::new()
             .append(true)
@@ -78,6 +79,13 @@ impl MetricsLog {
 
 pub fn read(path: &Path) -> Result<Vec<Record>, TrainError> {
     let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+    // A last line without its newline is a write the run did not finish (a full disk, a
+    // kill): the records before it are the log.
+    let text = match text.rfind('\n') {
+        Some(i) if !text.ends_with('\n') => &text[..=i],
+        None if !text.is_empty() => "",
+        _ => &text[..],
+    };
     text.lines()
         .filter(|l| !l.trim().is_empty())
         .enumerate()
@@ -91,6 +99,11 @@ pub fn read(path: &Path) -> Result<Vec<Record>, TrainError> {
 
 /// The training and validation loss (and L1) against the step, log-scaled, as a PNG.
 pub fn plot_loss(records: &[Record], out: &Path, title: &str) -> Result<(), TrainError> {
+    act_data::plot::draw_png(out, |file| draw_loss(records, out, file, title))
+}
+
+/// [`plot_loss`] into `file` (`out` names the plot in errors).
+fn draw_loss(records: &[Record], out: &Path, file: &Path, title: &str) -> Result<(), TrainError> {
     act_data::plot::register_font();
     let err =
         |e: &dyn std::fmt::Display| TrainError::Invalid(format!("{}: plot: {e}", out.display()));
@@ -121,7 +134,7 @@ pub fn plot_loss(records: &[Record], out: &Path, title: &str) -> Result<(), Trai
     let x_max = all.iter().map(|p| p.0).fold(1.0, f64::max);
     let y_min = all.iter().map(|p| p.1).fold(f64::INFINITY, f64::min);
     let y_max = all.iter().map(|p| p.1).fold(0.0, f64::max);
-    let root = BitMapBackend::new(out, (900, 540)).into_drawing_area();
+    let root = BitMapBackend::new(file, (900, 540)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 20))
@@ -158,4 +171,30 @@ pub fn plot_loss(records: &[Record], out: &Path, title: &str) -> Result<(), Trai
         .map_err(|e| err(&e))?;
     root.present().map_err(|e| err(&e))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A last line cut short (the disk filled, or the run was killed, mid-write) is not the log:
+    /// the records before it are read, and a resume keeps them; a bad line inside is an error.
+    #[test]
+    fn an_unfinished_last_line_is_dropped_and_a_bad_one_inside_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("metrics.jsonl");
+        let line = |step: u64| format!(r#"{{"step":{step},"split":"train","loss":1.5,"l1":0.5}}"#);
+        let cut = &line(3)[..20];
+        std::fs::write(&p, format!("{}\n{}\n{cut}", line(1), line(2))).unwrap();
+        let steps = |p: &Path| read(p).unwrap().iter().map(|r| r.step).collect::<Vec<_>>();
+        assert_eq!(steps(&p), [1, 2]);
+        drop(MetricsLog::open(&p, Some(2)).unwrap());
+        assert_eq!(steps(&p), [1, 2]);
+        assert!(std::fs::read_to_string(&p).unwrap().ends_with("}\n"));
+        std::fs::write(&p, format!("{}\n{cut}\n{}\n", line(1), line(2))).unwrap();
+        let err = read(&p).unwrap_err().to_string();
+        assert!(err.contains("line 2"), "{err}");
+        std::fs::write(&p, cut).unwrap();
+        assert_eq!(steps(&p), Vec::<u64>::new());
+    }
 }

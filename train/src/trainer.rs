@@ -310,8 +310,10 @@ impl Run {
         let run_dir = self.cfg.output.dir.clone();
         let metrics_path = run_dir.join("metrics.jsonl");
         let mut log = MetricsLog::open(&metrics_path, resume.map(|_| self.state.step))?;
-        std::fs::write(run_dir.join("train_config.toml"), self.cfg.to_toml()?)
-            .map_err(|e| TrainError::io(&run_dir, e))?;
+        act_data::error::write_atomic(
+            &run_dir.join("train_config.toml"),
+            self.cfg.to_toml()?.as_bytes(),
+        )?;
 
         let bar = opts.progress.then(|| {
             let b = act_data::progress::bar(t.steps, "steps", "training");

@@ -361,3 +361,73 @@ fn export_lerobot_round_trips() {
     let again = act_train(&["export", out.to_str().unwrap(), exported.to_str().unwrap()]);
     assert!(!again.status.success());
 }
+
+/// Bytes under a directory.
+fn bytes_under(path: &Path) -> u64 {
+    std::fs::read_dir(path)
+        .unwrap()
+        .map(|e| {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                bytes_under(&p)
+            } else {
+                std::fs::metadata(&p).map_or(0, |m| m.len())
+            }
+        })
+        .sum()
+}
+
+/// A disk that fills while training (a real tmpfs; skipped where mounting is not allowed): the
+/// next checkpoint fails with its path and "no space left", the one before stays whole and
+/// loads, no half-written checkpoint is left, and `--resume` once space is freed finishes the
+/// run as the uninterrupted one.
+#[test]
+fn a_full_disk_loses_no_checkpoint_and_resume_finishes_the_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = dataset(tmp.path(), 4);
+    let common = [
+        "--set",
+        "training.val_freq=0",
+        "--set",
+        "training.save_freq=10",
+        "--set",
+        "training.steps=30",
+    ];
+    let whole = tmp.path().join("whole");
+    ok(&run(&ds, &whole, &common));
+    let Some(fs) = act_data::tmpfs::Tmpfs::mount(64 << 20) else {
+        return;
+    };
+    let out = fs.path().join("run");
+    let mut first = common.to_vec();
+    first.extend(["--until", "10"]);
+    ok(&run(&ds, &out, &first));
+    let ckpts = out.join("checkpoints");
+    let size = bytes_under(&ckpts.join("000010"));
+    let filler = fs.fill(size / 2).unwrap();
+    let o = act_train(&["--resume", out.to_str().unwrap(), "--quiet"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "training went on on a full disk");
+    assert!(
+        act_data::tmpfs::says_disk_full(&err) && err.contains(fs.path().to_str().unwrap()),
+        "the error must name the path and the full disk: {err}"
+    );
+    assert_eq!(
+        std::fs::read_link(ckpts.join("last")).unwrap(),
+        Path::new("000010")
+    );
+    let mut names: Vec<String> = std::fs::read_dir(&ckpts)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(
+        names,
+        ["000010", "last"],
+        "a half-written checkpoint is left"
+    );
+    Policy::load(&ckpts.join("last"), &Device::flex()).expect("the last checkpoint loads");
+    std::fs::remove_file(filler).unwrap();
+    ok(&act_train(&["--resume", out.to_str().unwrap(), "--quiet"]));
+    assert_eq!(train_losses(&whole), train_losses(&out));
+}

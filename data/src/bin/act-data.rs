@@ -284,7 +284,7 @@ fn main() -> ExitCode {
     match run(Args::parse()) {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", act_data::error::report(e.as_ref()));
             ExitCode::from(2)
         }
     }
