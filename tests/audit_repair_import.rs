@@ -266,6 +266,7 @@ fn aloha_hdf5_converts_to_the_same_values() {
         fps: None,
         task: "transfer the cube".into(),
         image_storage: ImageStorage::Png,
+        reader: None,
     };
     let r = convert(&fixtures().join("aloha_hdf5"), &out, &cfg).unwrap();
     assert_eq!(

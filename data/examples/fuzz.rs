@@ -1,5 +1,5 @@
 //! A longer run of the seeded mutation tests: real inputs (a LeRobot dataset's files, an RLDS
-//! TFRecord shard, ROS bags of every storage, `.npz` episodes) mutated and read for N minutes,
+//! TFRecord shard, ROS bags of every storage, an ALOHA HDF5 episode, `.npz` episodes) mutated and read for N minutes,
 //! round-robin. Prints the inputs tried per parser, how many were refused with an error, and the
 //! panics (there must be none); exits 1 on a panic.
 //!
@@ -64,11 +64,24 @@ fn bag(_: &Path, path: &Path) -> act_data::Result<()> {
         .map(|_| ())
 }
 
+/// Through `act-data read-hdf5` (target/debug/act-data beside this example), as the command
+/// reads them: libhdf5 can crash on a damaged file.
+fn hdf5(_: &Path, path: &Path) -> act_data::Result<()> {
+    let exe = std::env::current_exe()
+        .ok()
+        .and_then(|e| Some(e.parent()?.parent()?.join("act-data")))
+        .filter(|e| e.is_file())
+        .ok_or_else(|| {
+            act_data::DataError::Invalid("build act-data first: cargo build -p act-data".into())
+        })?;
+    act_data::aloha::episode_frames(path, Some(&exe)).map(|_| ())
+}
+
 fn npz(_: &Path, path: &Path) -> act_data::Result<()> {
     act_data::numpy::read_npz(path).map(|_| ())
 }
 
-const TARGETS: [Target; 9] = [
+const TARGETS: [Target; 10] = [
     Target {
         name: "info.json",
         fixture: "v30_state",
@@ -116,6 +129,12 @@ const TARGETS: [Target; 9] = [
         fixture: "rosbag/mcap",
         file: "ep_001.mcap",
         read: bag,
+    },
+    Target {
+        name: "ALOHA HDF5",
+        fixture: "aloha_hdf5",
+        file: "episode_0.hdf5",
+        read: hdf5,
     },
     Target {
         name: ".npz",

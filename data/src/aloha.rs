@@ -5,6 +5,11 @@
 //! `/observations/images/<camera>` (T, H, W, 3) uint8 and `/action` (T, A), float32 or float64,
 //! and file attributes such as `sim` and `control_freq`. They become `observation.state`,
 //! `observation.velocity`, `observation.images.<camera>` and `action`.
+//!
+//! The files are read by libhdf5, a C library that can crash on a damaged file (1.10.8
+//! segfaulted in its attribute decoder on mutated episodes in our tests). `act-data convert`
+//! therefore reads each file in a process of its own (`act-data read-hdf5 FILE`, which streams
+//! the episode back; [`ConvertConfig::reader`]), so such a file is an error that names it.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -44,6 +49,9 @@ pub struct ConvertConfig {
     pub fps: Option<f64>,
     pub task: String,
     pub image_storage: ImageStorage,
+    /// An act-data executable to read each episode file in, through its `read-hdf5` command;
+    /// `None`: read in this process, where a file that crashes libhdf5 crashes the caller.
+    pub reader: Option<PathBuf>,
 }
 
 impl Default for ConvertConfig {
@@ -52,6 +60,7 @@ impl Default for ConvertConfig {
             fps: None,
             task: "ALOHA task".into(),
             image_storage: ImageStorage::Video,
+            reader: None,
         }
     }
 }
@@ -83,12 +92,39 @@ struct RawEpisode {
     sim: Option<bool>,
 }
 
+/// The most a dataset may hold per byte of its file: deflate, HDF5's usual filter, cannot pack
+/// more than 1032 bytes into one, so a dataset declared larger than this is a damaged header,
+/// refused before anything is allocated for it.
+const MAX_EXPANSION: u64 = 1100;
+
+/// Refuses a dataset whose declared size (its shape's product of `elem_bytes`) the file cannot
+/// hold, before it is read.
+fn check_declared(path: &Path, name: &str, shape: &[usize], elem_bytes: u64) -> Result<()> {
+    let file_len = std::fs::metadata(path)
+        .map_err(|e| DataError::io(path, e))?
+        .len();
+    let declared = shape
+        .iter()
+        .try_fold(elem_bytes, |n, &d| n.checked_mul(d as u64));
+    match declared {
+        Some(n) if n <= MAX_EXPANSION.saturating_mul(file_len.max(1)) => Ok(()),
+        _ => Err(h5err(
+            path,
+            name,
+            format!(
+                "shape {shape:?} declares more data than a {file_len}-byte file can hold (a damaged header)"
+            ),
+        )),
+    }
+}
+
 /// Reads a (T, D) float dataset as f32.
 fn read_matrix(file: &hdf5::File, path: &Path, name: &str) -> Result<(usize, usize, Vec<f32>)> {
     let ds = file
         .dataset(name)
         .map_err(|e| h5err(path, name, format!("cannot open: {e}")))?;
     let shape = ds.shape();
+    check_declared(path, name, &shape, 8)?;
     if shape.len() != 2 {
         return Err(h5err(
             path,
@@ -130,6 +166,161 @@ fn read_attr_bool(file: &hdf5::File, name: &str) -> Option<bool> {
     a.read_scalar::<bool>()
         .ok()
         .or_else(|| a.read_scalar::<i64>().ok().map(|v| v != 0))
+}
+
+/// Reads one episode file whole, as [`convert`] does (in the `reader` executable's process when
+/// given), and returns its frame count: a check of a file before a conversion, and the entry of
+/// the HDF5 robustness tests.
+pub fn episode_frames(path: &Path, reader: Option<&Path>) -> Result<usize> {
+    load(path, reader).map(|e| e.len)
+}
+
+fn load(path: &Path, reader: Option<&Path>) -> Result<RawEpisode> {
+    match reader {
+        Some(exe) => read_isolated(exe, path),
+        None => read_episode(path),
+    }
+}
+
+/// The header line of an episode streamed by [`write_episode`]; the arrays' bytes follow in
+/// its order, little-endian.
+#[derive(Serialize, serde::Deserialize)]
+struct Streamed {
+    len: usize,
+    control_freq: Option<f64>,
+    sim: Option<bool>,
+    /// (name, shape): `qpos`, `qvel`, `action` as float32 (T, D); `image:<camera>` as uint8
+    /// (T, H, W, 3).
+    arrays: Vec<(String, Vec<usize>)>,
+}
+
+/// Reads the episode file `path` and streams it to `out` (what `act-data read-hdf5` does, for
+/// [`ConvertConfig::reader`]).
+pub fn write_episode(path: &Path, out: &mut impl std::io::Write) -> Result<()> {
+    let ep = read_episode(path)?;
+    let t = ep.len;
+    let mut arrays = vec![("qpos".to_string(), vec![t, ep.qpos.0])];
+    if let Some((d, _)) = &ep.qvel {
+        arrays.push(("qvel".into(), vec![t, *d]));
+    }
+    arrays.push(("action".into(), vec![t, ep.action.0]));
+    for (cam, (h, w, _)) in &ep.images {
+        arrays.push((format!("image:{cam}"), vec![t, *h, *w, 3]));
+    }
+    let header = Streamed {
+        len: t,
+        control_freq: ep.control_freq,
+        sim: ep.sim,
+        arrays,
+    };
+    let io = |e| DataError::io("<stdout>", e);
+    let line = serde_json::to_string(&header).map_err(|e| DataError::Invalid(e.to_string()))?;
+    writeln!(out, "{line}").map_err(io)?;
+    let floats = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+    out.write_all(&floats(&ep.qpos.1)).map_err(io)?;
+    if let Some((_, v)) = &ep.qvel {
+        out.write_all(&floats(v)).map_err(io)?;
+    }
+    out.write_all(&floats(&ep.action.1)).map_err(io)?;
+    for (_, _, v) in ep.images.values() {
+        out.write_all(v).map_err(io)?;
+    }
+    out.flush().map_err(io)
+}
+
+/// [`read_episode`] in a child process (`exe read-hdf5 path`): a crash there is an error here.
+fn read_isolated(exe: &Path, path: &Path) -> Result<RawEpisode> {
+    use std::io::{BufRead, BufReader, Read};
+    use std::process::{Command, Stdio};
+    let mut child = Command::new(exe)
+        .arg("read-hdf5")
+        .arg(path)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .map_err(|e| DataError::io(exe, e))?;
+    // Drained beside stdout, so a long message cannot fill its pipe and stall the child.
+    let mut stderr = child.stderr.take().expect("piped");
+    let errors = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = stderr.read_to_string(&mut s);
+        s
+    });
+    let mut stdout = BufReader::new(child.stdout.take().expect("piped"));
+    let streamed = read_streamed(&mut stdout);
+    drop(stdout);
+    let status = child.wait().map_err(|e| DataError::io(exe, e))?;
+    let stderr = errors.join().unwrap_or_default();
+    if !status.success() {
+        #[cfg(unix)]
+        if let Some(sig) = std::os::unix::process::ExitStatusExt::signal(&status) {
+            return Err(h5err(
+                path,
+                "/",
+                format!(
+                    "reading it crashed libhdf5 (signal {sig}): the file is damaged or not an HDF5 file"
+                ),
+            ));
+        }
+        // The child's own error, which names the file and the dataset.
+        let msg = stderr
+            .lines()
+            .rev()
+            .find_map(|l| l.strip_prefix("error: "))
+            .unwrap_or(stderr.trim());
+        return Err(DataError::Invalid(msg.to_string()));
+    }
+    return streamed.map_err(|e| h5err(path, "/", format!("{} read-hdf5: {e}", exe.display())));
+
+    fn read_streamed(r: &mut impl BufRead) -> std::result::Result<RawEpisode, String> {
+        let mut line = String::new();
+        r.take(1 << 20)
+            .read_line(&mut line)
+            .map_err(|e| e.to_string())?;
+        let h: Streamed = serde_json::from_str(&line).map_err(|e| e.to_string())?;
+        let mut ep = RawEpisode {
+            qpos: (0, Vec::new()),
+            qvel: None,
+            action: (0, Vec::new()),
+            images: BTreeMap::new(),
+            len: h.len,
+            control_freq: h.control_freq,
+            sim: h.sim,
+        };
+        for (name, shape) in h.arrays {
+            let elem = if name.starts_with("image:") { 1 } else { 4 };
+            let n = shape
+                .iter()
+                .try_fold(elem, |n: usize, &d| n.checked_mul(d))
+                .ok_or("an array's size overflows")?;
+            let mut bytes = Vec::new();
+            r.take(n as u64)
+                .read_to_end(&mut bytes)
+                .map_err(|e| e.to_string())?;
+            if bytes.len() != n {
+                return Err(format!("`{name}` ended after {} of {n} bytes", bytes.len()));
+            }
+            let floats = || {
+                bytes
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect::<Vec<f32>>()
+            };
+            let cols = shape.get(1).copied().unwrap_or(0);
+            match name.as_str() {
+                "qpos" => ep.qpos = (cols, floats()),
+                "qvel" => ep.qvel = Some((cols, floats())),
+                "action" => ep.action = (cols, floats()),
+                _ => {
+                    let cam = name.trim_start_matches("image:").to_string();
+                    let (h, w) = (cols, shape.get(2).copied().unwrap_or(0));
+                    ep.images.insert(cam, (h, w, bytes));
+                }
+            }
+        }
+        Ok(ep)
+    }
 }
 
 fn read_episode(path: &Path) -> Result<RawEpisode> {
@@ -181,6 +372,7 @@ fn read_episode(path: &Path) -> Result<RawEpisode> {
                     format!("{} frames, /observations/qpos has {t}", shape[0]),
                 ));
             }
+            check_declared(path, &name, &shape, 1)?;
             let v: Vec<u8> = ds
                 .read_raw::<u8>()
                 .map_err(|e| h5err(path, &name, format!("cannot read as uint8: {e}")))?;
@@ -233,7 +425,8 @@ fn names(d: usize) -> serde_json::Value {
 /// Converts every episode of `dir` into a LeRobot v3.0 dataset at `out`.
 pub fn convert(dir: &Path, out: &Path, cfg: &ConvertConfig) -> Result<ConvertReport> {
     let files = episode_files(dir)?;
-    let first = read_episode(&files[0])?;
+    let reader = cfg.reader.as_deref();
+    let first = load(&files[0], reader)?;
     let fps = cfg.fps.or(first.control_freq).unwrap_or(ALOHA_FPS);
     let mut features = IndexMap::new();
     let with_names = |d: usize| Feature {
@@ -264,7 +457,7 @@ pub fn convert(dir: &Path, out: &Path, cfg: &ConvertConfig) -> Result<ConvertRep
         bar.inc(1);
         let ep = match next.take() {
             Some(ep) => ep,
-            None => read_episode(path)?,
+            None => load(path, reader)?,
         };
         // Every file must have the first file's layout.
         let mismatch = |what: &str, msg: String| {

@@ -287,7 +287,8 @@ pub fn audit(
     Ok(false)
 }
 
-/// `act-data convert --from aloha-hdf5`.
+/// `act-data convert --from aloha-hdf5`, from the act-data binary: each file is read through
+/// its own `read-hdf5` command, in a process of its own.
 #[cfg(feature = "hdf5")]
 pub fn convert_aloha(
     input: &Path,
@@ -304,6 +305,8 @@ pub fn convert_aloha(
         } else {
             crate::writer::ImageStorage::Video
         },
+        // Each file in a process of its own: libhdf5 can crash on a damaged file.
+        reader: std::env::current_exe().ok(),
     };
     let r = crate::aloha::convert(input, output, &cfg)?;
     Ok(format!(

@@ -542,3 +542,115 @@ fn stats_on_a_full_disk_keep_the_old_ones() {
     let info = act_data(&["info", ds.to_str().unwrap()]);
     assert!(info.status.success());
 }
+
+/// The ALOHA conversion reads each file through `act-data read-hdf5` in a process of its own;
+/// what it streams back is the file as read in this process, value for value.
+#[test]
+fn hdf5_episodes_read_in_their_own_process_are_the_same() {
+    let exe = PathBuf::from(env!("CARGO_BIN_EXE_act-data"));
+    let tmp = tempfile::tempdir().unwrap();
+    let convert = |reader: Option<PathBuf>, out: &str| {
+        let cfg = act_data::aloha::ConvertConfig {
+            image_storage: act_data::writer::ImageStorage::Png,
+            reader,
+            ..Default::default()
+        };
+        let out = tmp.path().join(out);
+        act_data::aloha::convert(&fixture("aloha_hdf5"), &out, &cfg).unwrap();
+        act_data::LeRobotDataset::open(&out).unwrap()
+    };
+    let (a, b) = (convert(None, "here"), convert(Some(exe), "apart"));
+    assert_eq!(a.num_frames(), b.num_frames());
+    for key in ["observation.state", "observation.velocity", "action"] {
+        let rows = |d: &act_data::LeRobotDataset| {
+            (0..d.num_frames())
+                .flat_map(|i| d.numeric[key].row(i).to_vec())
+                .collect::<Vec<f32>>()
+        };
+        assert!(rows(&a) == rows(&b), "{key} differs");
+    }
+    // The frames too: PNG storage keeps them in the data file, written the same way.
+    let rel = "data/chunk-000/file-000.parquet";
+    let (x, y) = (
+        std::fs::read(tmp.path().join("here").join(rel)).unwrap(),
+        std::fs::read(tmp.path().join("apart").join(rel)).unwrap(),
+    );
+    assert!(x == y, "{rel} differs");
+}
+
+/// 1,000 seeded mutations of a real ALOHA episode (bit flips, bytes overwritten, lengths
+/// inflated, cuts, repeats), read as `act-data convert` reads them: each is read or refused with
+/// an error naming the file, never a crash of the caller. libhdf5 itself segfaults on some;
+/// those come back as errors that say so. A dataset that declares more than the file can
+/// hold is refused before it is allocated.
+#[test]
+fn mutated_hdf5_episodes_give_errors_not_crashes() {
+    let exe = PathBuf::from(env!("CARGO_BIN_EXE_act-data"));
+    let original = std::fs::read(fixture("aloha_hdf5/episode_0.hdf5")).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let mut rng = act_data::mutate::Mutator::new(32);
+    let inputs: Vec<Vec<u8>> = (0..1000).map(|_| rng.mutate(&original)).collect();
+    let results: Vec<(usize, Result<bool, String>)> = std::thread::scope(|s| {
+        let workers: Vec<_> = (0..4)
+            .map(|w| {
+                let (inputs, exe, dir) = (&inputs, &exe, tmp.path());
+                s.spawn(move || {
+                    (w..inputs.len())
+                        .step_by(4)
+                        .map(|k| {
+                            let path = dir.join(format!("m{k}.hdf5"));
+                            std::fs::write(&path, &inputs[k]).unwrap();
+                            let r = act_data::mutate::no_panic(|| {
+                                act_data::aloha::episode_frames(&path, Some(exe))
+                            })
+                            .map(|r| match r {
+                                Ok(_) => false,
+                                Err(e) => {
+                                    let e = e.to_string();
+                                    assert!(e.contains(&format!("m{k}.hdf5")), "{k}: {e}");
+                                    true
+                                }
+                            });
+                            (k, r)
+                        })
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        workers
+            .into_iter()
+            .flat_map(|w| w.join().unwrap())
+            .collect()
+    });
+    let mut refused = 0;
+    for (k, r) in results {
+        match r {
+            Ok(true) => refused += 1,
+            Ok(false) => {}
+            Err(p) => panic!("mutation {k} panicked: {p}"),
+        }
+    }
+    // Most mutations land in image bytes and still read; the structural ones must be refused.
+    assert!(refused > 100, "{refused} of 1000 refused");
+}
+
+/// An episode on which libhdf5 1.10.8 segfaults in its attribute decoder (input 5318 of
+/// `cargo run -p act-data --example fuzz -- --seed 3`, a mutation of the ALOHA fixture): the
+/// conversion reads it in a process of its own, so it is an error naming the file, not a crash.
+#[test]
+fn an_episode_that_crashes_libhdf5_is_an_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out_dir = tmp.path().join("out");
+    let dir = fixture("aloha_hdf5_bad/crashes_libhdf5");
+    let out = act_data(&[
+        "convert",
+        "--from",
+        "aloha-hdf5",
+        dir.to_str().unwrap(),
+        out_dir.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("episode_0.hdf5"), "{err}");
+    assert!(!out_dir.exists());
+}

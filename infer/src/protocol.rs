@@ -593,3 +593,65 @@ pub fn decode_reply(frame: &[u8]) -> Result<(Reply, Timing), String> {
     }
     Err("the reply holds neither `actions` nor `action`".into())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use act_data::mutate::{Mutator, refused};
+
+    /// 3,000 seeded mutations of real observation frames (a state vector, an environment state
+    /// and a 24x32 uint8 frame, with and without `reset`; bits flipped, bytes overwritten,
+    /// lengths inflated, cuts, repeats) through the server's frame decoder: each is an error or
+    /// an observation of the policy's shapes, never a panic, and no declared length is
+    /// allocated before it is checked against the frame (an inflated one would abort the test).
+    #[test]
+    fn mutated_frames_give_errors_not_panics() {
+        let meta = Metadata {
+            version: "test".into(),
+            checkpoint: "test".into(),
+            mode: ServeMode::Chunk,
+            execution: None,
+            chunk_size: 10,
+            n_action_steps: 10,
+            action_dim: 14,
+            state_dim: Some(14),
+            env_state_dim: Some(7),
+            cameras: vec![("observation.images.top".into(), [3, 24, 32])],
+            max_message_bytes: 1 << 20,
+            max_frame_pixels: 24 * 32,
+            prefetch: 0,
+        };
+        let mut images = BTreeMap::new();
+        let rgb: Vec<u8> = (0..24 * 32 * 3).map(|i| (i * 7 % 251) as u8).collect();
+        images.insert(
+            "observation.images.top".to_string(),
+            Image {
+                height: 24,
+                width: 32,
+                pixels: Pixels::Rgb8(rgb),
+            },
+        );
+        let obs = Observation {
+            state: Some((0..14).map(|i| i as f32 * 0.1).collect()),
+            env_state: Some(vec![0.5; 7]),
+            images,
+        };
+        let frames = [
+            encode_observation(&obs, false),
+            encode_observation(&obs, true),
+        ];
+        let good = decode_request(&frames[0], &meta).unwrap();
+        assert_eq!(good.observation.as_ref(), Some(&obs));
+        let mut m = Mutator::new(32);
+        let (mut errors, mut read) = (0, 0);
+        for i in 0..3000 {
+            let frame = m.mutate(&frames[i % 2]);
+            match refused(|| decode_request(&frame, &meta)) {
+                Ok(true) => errors += 1,
+                Ok(false) => read += 1,
+                Err(panic) => panic!("mutation {i} panicked: {panic}"),
+            }
+        }
+        assert!(errors > 1000 && read > 0, "{errors} errors, {read} read");
+    }
+}

@@ -22,6 +22,11 @@ struct Args {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Reads one ALOHA HDF5 episode file and streams it to stdout: `convert --from aloha-hdf5`
+    /// reads each file through it, in a process of its own, since libhdf5 can crash on a
+    /// damaged file.
+    #[command(hide = true)]
+    ReadHdf5 { file: PathBuf },
     /// Version, fps, features, episodes, frames, cameras and tasks of a dataset.
     Info {
         /// Dataset directory (holds meta/ and data/).
@@ -509,6 +514,15 @@ fn run(args: Args) -> Result<ExitCode> {
             };
             let report = act_data::rlds::export(&dataset, &output, &cfg)?;
             print!("{}", cli::rlds_export_summary(&report, json)?);
+        }
+        #[cfg(feature = "hdf5")]
+        Command::ReadHdf5 { file } => {
+            let stdout = std::io::stdout();
+            act_data::aloha::write_episode(&file, &mut std::io::BufWriter::new(stdout.lock()))?;
+        }
+        #[cfg(not(feature = "hdf5"))]
+        Command::ReadHdf5 { .. } => {
+            anyhow::bail!("act-data was built without the `hdf5` feature");
         }
         Command::Plot {
             dataset,
