@@ -179,7 +179,7 @@ fn mutated_datasets_and_tfrecords_give_errors_not_panics() {
         n_obs_steps: 1,
     };
     let mut errors = 0;
-    for k in 0..600 {
+    for k in 0..2500 {
         let (_tmp, dir) = copy_fixture("v30_state");
         let file = dir.join(files[k % files.len()]);
         let bytes = std::fs::read(&file).unwrap();
@@ -200,12 +200,12 @@ fn mutated_datasets_and_tfrecords_give_errors_not_panics() {
             Err(p) => panic!("{}, mutation {k}: panicked: {p}", files[k % files.len()]),
         }
     }
-    assert!(errors > 60, "{errors} of 600 refused");
+    assert!(errors > 250, "{errors} of 2500 refused");
 
     let shard = "act_rlds_fixture-train.tfrecord-00000-of-00002";
     let original = std::fs::read(common::fixtures().join("rlds_tfds").join(shard)).unwrap();
     let mut errors = 0;
-    for k in 0..150 {
+    for k in 0..1000 {
         let (tmp, dir) = copy_fixture("rlds_tfds");
         std::fs::write(dir.join(shard), rng.mutate(&original)).unwrap();
         let cfg = act_data::rlds::ImportConfig {
@@ -217,7 +217,7 @@ fn mutated_datasets_and_tfrecords_give_errors_not_panics() {
             Err(p) => panic!("TFRecord mutation {k}: panicked: {p}"),
         }
     }
-    assert!(errors > 15, "{errors} of 150 refused");
+    assert!(errors > 100, "{errors} of 1000 refused");
 }
 
 /// Found by `cargo run -p act-data --example fuzz -- --seed 7`: its inputs 11055 (a frame

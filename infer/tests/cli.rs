@@ -202,7 +202,7 @@ fn mutated_checkpoints_give_errors_not_panics() {
     let device = burn::tensor::Device::flex();
     let mut rng = Mutator::new(30);
     let mut errors = 0;
-    for k in 0..250 {
+    for k in 0..1000 {
         let tmp = tempfile::tempdir().unwrap();
         let ckpt = copy_checkpoint(tmp.path());
         let file = ckpt.join(files[k % files.len()]);
@@ -218,5 +218,5 @@ fn mutated_checkpoints_give_errors_not_panics() {
             Err(p) => panic!("{}, mutation {k}: panicked: {p}", files[k % files.len()]),
         }
     }
-    assert!(errors > 50, "{errors} of 250 refused");
+    assert!(errors > 200, "{errors} of 1000 refused");
 }

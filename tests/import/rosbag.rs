@@ -319,7 +319,7 @@ fn mutated_bags_give_errors_not_panics() {
         ("mcap/ep_001.mcap", "mcap"),
     ] {
         let original = std::fs::read(fixtures().join("rosbag").join(input)).unwrap();
-        for k in 0..150 {
+        for k in 0..400 {
             let b = rng.mutate(&original);
             let path = tmp.path().join(format!("m.{ext}"));
             std::fs::write(&path, &b).unwrap();
