@@ -80,6 +80,8 @@ stamp() { echo "[vision-job $(( $(date +%s) - start )) s] $*"; }
 now() { date +%s.%N; }
 secs() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.1f", b - a }'; }
 rate() { sed -n 's/.*"success_rate":\([0-9.]*\).*/\1/p' "$1"; }
+# A rollout's 95% interval and chunk boundary ratio from its --json line, as JSON values.
+field() { python3 -c 'import json,sys; print(json.dumps(json.loads(open(sys.argv[1]).read())[sys.argv[2]]))' "$1" "$2"; }
 
 # 1. Demonstrations, rendered by the simulator at the policy's camera size.
 if [ ! -f "$ds/meta/act_rs_sim.json" ]; then
@@ -133,9 +135,9 @@ for k in $(seq 1 "$segments"); do
             --max-steps "$max_steps" --out "$pt" --json | tail -1 > "$pt/result.json"
         eval_s=$(awk -v a="$eval_s" -v b="$(secs "$t0" "$(now)")" 'BEGIN { printf "%.1f", a + b }')
         echo "$eval_s" > "$out/curve_eval_seconds"
-        printf '{"step":%d,"train_minutes":%s,"success_rate":%s,"episodes":%d,"seed":1000,"label":"%d episodes, action queue"}\n' \
+        printf '{"step":%d,"train_minutes":%s,"success_rate":%s,"episodes":%d,"seed":1000,"label":"%d episodes, action queue","chunk_boundary_ratio":%s}\n' \
             "$until" "$(awk -v s="$train_s" 'BEGIN { printf "%.2f", s / 60 }')" "$(rate "$pt/result.json")" \
-            "$curve_episodes" "$curve_episodes" >> "$curve"
+            "$curve_episodes" "$curve_episodes" "$(field "$pt/result.json" chunk_boundary_ratio)" >> "$curve"
         "$bin/act-eval" curve --points "$curve" --task "$task" --out "$out/curve.png" \
             --title "$task, one ${size} camera, ResNet-18 from random init"
     fi
@@ -170,8 +172,8 @@ e=$(rate "$out/eval_ensemble/result.json")
 last=$(( final_episodes - 1 + 1000 ))
 final_curve=$out/curve_final.jsonl
 cp "$curve" "$final_curve"
-printf '{"step":%d,"train_minutes":%s,"success_rate":%s,"episodes":%d,"seed":1000,"label":"final, %d episodes, action queue"}\n' \
-    "$steps" "$train_min" "$q" "$final_episodes" "$final_episodes" >> "$final_curve"
+printf '{"step":%d,"train_minutes":%s,"success_rate":%s,"episodes":%d,"seed":1000,"label":"final, %d episodes, action queue","chunk_boundary_ratio":%s}\n' \
+    "$steps" "$train_min" "$q" "$final_episodes" "$final_episodes" "$(field "$out/eval/result.json" chunk_boundary_ratio)" >> "$final_curve"
 printf '{"step":%d,"train_minutes":%s,"success_rate":%s,"episodes":%d,"seed":1000,"label":"final, %d episodes, temporal ensembling 0.01"}\n' \
     "$steps" "$train_min" "$e" "$final_episodes" "$final_episodes" >> "$final_curve"
 "$bin/act-eval" curve --points "$final_curve" --task "$task" --out "$out/curve.png" \
@@ -182,6 +184,9 @@ cat > "$out/report.json" <<JSON
 {"task": "$task", "recipe": "$cfg", "camera": "top", "size": "$size", "demonstrations": $episodes,
  "rendering": "$quality", "steps": $steps, "segments": $segments,
  "success_rate_queue": $q, "success_rate_ensemble_0.01": $e,
+ "success_ci95_queue": $(field "$out/eval/result.json" success_ci95),
+ "success_ci95_ensemble_0.01": $(field "$out/eval_ensemble/result.json" success_ci95),
+ "chunk_boundary_ratio_queue": $(field "$out/eval/result.json" chunk_boundary_ratio),
  "episodes": $final_episodes, "seeds": "1000-$last", "curve_episodes": $curve_episodes,
  "record_seconds": $record_s, "train_minutes": $train_min, "curve_eval_seconds": $eval_s,
  "final_eval_seconds": $final_s, "seconds": $total}

@@ -22,6 +22,17 @@ pub struct CurvePoint {
     pub seed: u64,
     /// The series the point belongs to, e.g. "20 episodes, action queue".
     pub label: String,
+    /// The rollout's `chunk_boundary_ratio`, when it had one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chunk_boundary_ratio: Option<f64>,
+}
+
+impl CurvePoint {
+    /// The Wilson interval at 95% of the point's success rate over its episodes.
+    pub fn ci95(&self) -> [f64; 2] {
+        let k = (self.success_rate * self.episodes as f64).round() as usize;
+        crate::interval::wilson_ci95(k, self.episodes)
+    }
 }
 
 /// The published success rates for a task: (figure, label).
@@ -158,6 +169,15 @@ fn draw_curve(
                 .map(|&(x, y)| Circle::new((x, y), 4, color.filled())),
         )
         .map_err(|e| err(&e))?;
+        // Each point's 95% interval over its episodes.
+        c.draw_series(points.iter().filter(|p| p.label == *label).map(|p| {
+            let [lo, hi] = p.ci95();
+            PathElement::new(
+                vec![(p.train_minutes, lo * 100.0), (p.train_minutes, hi * 100.0)],
+                color.mix(0.6).stroke_width(2),
+            )
+        }))
+        .map_err(|e| err(&e))?;
     }
     c.configure_series_labels()
         .position(SeriesLabelPosition::LowerRight)
@@ -219,6 +239,7 @@ mod tests {
                 episodes: 20,
                 seed: 1000,
                 label: "20 episodes, action queue".into(),
+                chunk_boundary_ratio: None,
             })
             .chain([CurvePoint {
                 step: 3000,
@@ -227,6 +248,7 @@ mod tests {
                 episodes: 50,
                 seed: 1000,
                 label: "50 episodes, action queue".into(),
+                chunk_boundary_ratio: Some(1.2),
             }])
             .collect();
         let dir = tempfile::tempdir().unwrap();

@@ -10,6 +10,7 @@
 //! - [`curve`]: success against training minutes, beside the published figures.
 
 pub mod curve;
+pub mod interval;
 pub mod protocol;
 pub mod record;
 pub mod rollout;

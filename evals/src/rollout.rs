@@ -13,6 +13,8 @@ use act_infer::{Controller, Execution, Observation};
 use plotters::prelude::*;
 use serde::Serialize;
 
+use crate::interval::{BoundaryJumps, JERKY_RATIO, wilson_ci95};
+
 use crate::EvalError;
 use crate::sim::{Mode, Obs, Quality, Reset, Sim, Task};
 
@@ -54,8 +56,18 @@ pub struct EpisodeResult {
 #[derive(Debug, Clone, Serialize)]
 pub struct RolloutReport {
     pub success_rate: f64,
+    /// The Wilson score interval of `success_rate` at 95%, `[lo, hi]`.
+    pub success_ci95: [f64; 2],
     /// The share of episodes whose maximum reward reached 1, 2, 3, 4.
     pub stage_rates: [f64; 4],
+    /// Each stage rate's Wilson interval at 95%.
+    pub stage_ci95: [[f64; 2]; 4],
+    /// The mean action change where a new chunk began over the mean elsewhere (null with
+    /// temporal ensembling, which begins one every step). Above 3, execution is jerky at chunk
+    /// boundaries.
+    pub chunk_boundary_ratio: Option<f64>,
+    /// What the run found wrong, in the ACT guide's terms (also logged).
+    pub warnings: Vec<String>,
     pub mean_return: f64,
     pub episodes: Vec<EpisodeResult>,
     pub task: Task,
@@ -144,6 +156,13 @@ pub fn rollout(
     let mut results = Vec::new();
     let mut step_ms = Vec::new();
     let mut videos = Vec::new();
+    // Where chunks begin: every `period` steps from the episode's start.
+    let period = match policy.execution() {
+        Execution::Queue { n_action_steps } => Some(n_action_steps.max(1)),
+        Execution::Blend { query_freq, .. } => Some(query_freq.max(1)),
+        Execution::Ensemble { .. } => None,
+    };
+    let mut jumps = BoundaryJumps::default();
     for k in 0..cfg.episodes {
         let seed = cfg.seed + k as u64;
         let record_video = k < cfg.videos;
@@ -170,11 +189,16 @@ pub fn rollout(
             grab(sim, &mut frames)?;
         }
         let (mut max_reward, mut ret, mut steps) = (0f64, 0f64, 0);
-        for _ in 0..cfg.max_steps {
+        let mut prev: Option<Vec<f32>> = None;
+        for t_step in 0..cfg.max_steps {
             let t = Instant::now();
             let a = policy.select_action(&observation(&cams, &obs))?;
             step_ms.push(t.elapsed().as_secs_f64() * 1e3);
             fingerprint.add(&a);
+            if let (Some(p), Some(period)) = (&prev, period) {
+                jumps.add(p, &a, t_step % period == 0);
+            }
+            prev = Some(a.clone());
             let a: Vec<f64> = a.iter().map(|&x| x as f64).collect();
             obs = sim.step(&a)?;
             steps += 1;
@@ -226,8 +250,27 @@ pub fn rollout(
     }
     step_ms.sort_by(f64::total_cmp);
     let execution = policy.execution();
+    let ci = |rate: f64| {
+        wilson_ci95(
+            (rate * results.len() as f64).round() as usize,
+            results.len(),
+        )
+    };
+    let chunk_boundary_ratio = jumps.ratio();
+    let mut warnings = Vec::new();
+    if let Some(r) = chunk_boundary_ratio.filter(|r| *r > JERKY_RATIO) {
+        let w = format!(
+            "execution is jerky at chunk boundaries: the actions change {r:.1} times as much where a new chunk begins as between (above {JERKY_RATIO}); execute with temporal ensembling (--ensemble 0.01) or re-query more often (--query-freq)"
+        );
+        tracing::warn!("{w}");
+        warnings.push(w);
+    }
     let report = RolloutReport {
         success_rate: stage_rates[3],
+        success_ci95: ci(stage_rates[3]),
+        stage_ci95: stage_rates.map(ci),
+        chunk_boundary_ratio,
+        warnings,
         stage_rates,
         mean_return: results.iter().map(|r| r.ret).sum::<f64>() / n,
         episodes: results,
@@ -291,10 +334,15 @@ fn draw_summary(r: &RolloutReport, out: &Path, file: &Path) -> Result<(), EvalEr
     let root = root
         .titled(
             &format!(
-                "{}: success {:.0}% of {} episodes ({mode})",
+                "{}: success {:.0}% (95% CI {:.0}-{:.0}%) of {} episodes ({mode}){}",
                 r.task.name(),
                 r.success_rate * 100.0,
-                r.episodes.len()
+                r.success_ci95[0] * 100.0,
+                r.success_ci95[1] * 100.0,
+                r.episodes.len(),
+                r.chunk_boundary_ratio
+                    .map(|b| format!(", chunk boundary ratio {b:.2}"))
+                    .unwrap_or_default()
             ),
             ("sans-serif", 20),
         )
@@ -318,6 +366,16 @@ fn draw_summary(r: &RolloutReport, out: &Path, file: &Path) -> Result<(), EvalEr
             [(x - 0.35, 0.0), (x + 0.35, *v)],
             RGBColor(31, 119, 180).filled(),
         )
+    }))
+    .map_err(|e| err(&e))?;
+    // Each stage's 95% interval as an error bar.
+    c.draw_series(r.stage_ci95.iter().enumerate().flat_map(|(i, [lo, hi])| {
+        let x = i as f64 + 1.0;
+        [
+            PathElement::new(vec![(x, *lo), (x, *hi)], BLACK.stroke_width(2)),
+            PathElement::new(vec![(x - 0.1, *lo), (x + 0.1, *lo)], BLACK.stroke_width(2)),
+            PathElement::new(vec![(x - 0.1, *hi), (x + 0.1, *hi)], BLACK.stroke_width(2)),
+        ]
     }))
     .map_err(|e| err(&e))?;
     let n = r.episodes.len().max(1);
@@ -369,7 +427,11 @@ mod tests {
             .collect();
         let report = RolloutReport {
             success_rate: 0.2,
+            success_ci95: wilson_ci95(10, 50),
             stage_rates: [0.8, 0.6, 0.4, 0.2],
+            stage_ci95: [40, 30, 20, 10].map(|k| wilson_ci95(k, 50)),
+            chunk_boundary_ratio: Some(1.5),
+            warnings: Vec::new(),
             mean_return: 50.0,
             episodes,
             task: crate::sim::Task::TransferCube,

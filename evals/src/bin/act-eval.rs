@@ -155,7 +155,8 @@ enum Command {
         out: PathBuf,
         #[arg(long, value_enum, default_value = "cpu")]
         device: DeviceArg,
-        /// The last line printed is {"success_rate", "stage_rates", "mean_return", "episodes"}.
+        /// The last line printed is {"success_rate", "success_ci95", "stage_rates",
+        /// "stage_ci95", "chunk_boundary_ratio", "mean_return", "episodes"}.
         #[arg(long)]
         json: bool,
     },
@@ -318,13 +319,19 @@ fn main() -> Result<()> {
             let r = rollout(&mut sim, policy.as_mut(), &cfg, server.clone(), Some(&bar))?;
             bar.finish_and_clear();
             sim.close()?;
+            let [lo, hi] = r.success_ci95;
             println!(
-                "{}: success {:.1}% over {} episodes (stages {:?}), mean return {:.1}; {}",
+                "{}: success {:.1}% (95% CI {:.1}-{:.1}%) over {} episodes (stages {:?}), mean return {:.1}{}; {}",
                 cfg.task.name(),
                 r.success_rate * 100.0,
+                lo * 100.0,
+                hi * 100.0,
                 r.episodes.len(),
                 r.stage_rates,
                 r.mean_return,
+                r.chunk_boundary_ratio
+                    .map(|b| format!(", chunk boundary ratio {b:.2}"))
+                    .unwrap_or_default(),
                 cfg.out.join("eval.json").display()
             );
             if json {
@@ -332,7 +339,10 @@ fn main() -> Result<()> {
                     "{}",
                     serde_json::json!({
                         "success_rate": r.success_rate,
+                        "success_ci95": r.success_ci95,
                         "stage_rates": r.stage_rates,
+                        "stage_ci95": r.stage_ci95,
+                        "chunk_boundary_ratio": r.chunk_boundary_ratio,
                         "mean_return": r.mean_return,
                         "episodes": r.episodes,
                     })
