@@ -374,6 +374,12 @@ impl Policy {
         }
     }
 
+    /// Actions in robot units (any number of `[A]` rows back to back) to the model's normalized
+    /// units, in place: what training compares the predictions with.
+    pub fn normalize_action(&self, a: &mut [f32]) {
+        self.norm.action.inverse().apply(a);
+    }
+
     pub fn cameras(&self) -> &CameraShapes {
         &self.cameras
     }

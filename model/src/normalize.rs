@@ -128,6 +128,18 @@ impl Affine {
         a
     }
 
+    /// The transform that undoes this one: `x = (y - add) * div / mul + sub` (the normalizer of
+    /// an unnormalizer; LeRobot's normalizer divides by `std + eps` where this divides by `std`,
+    /// a difference of eps).
+    pub fn inverse(&self) -> Self {
+        Self {
+            sub: self.add.clone(),
+            mul: self.div.clone(),
+            div: self.mul.clone(),
+            add: self.sub.clone(),
+        }
+    }
+
     pub fn is_identity(&self) -> bool {
         *self == Self::identity(self.sub.len())
     }

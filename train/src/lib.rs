@@ -13,6 +13,7 @@
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
+pub mod doctor;
 pub mod inputs;
 pub mod metrics;
 pub mod optim;
@@ -72,6 +73,8 @@ pub enum TrainError {
     Data(#[from] act_data::DataError),
     #[error(transparent)]
     Model(#[from] act_model::ModelError),
+    #[error(transparent)]
+    Infer(#[from] act_infer::InferError),
 }
 
 impl TrainError {

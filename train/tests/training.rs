@@ -431,3 +431,142 @@ fn a_full_disk_loses_no_checkpoint_and_resume_finishes_the_run() {
     ok(&act_train(&["--resume", out.to_str().unwrap(), "--quiet"]));
     assert_eq!(train_losses(&whole), train_losses(&out));
 }
+
+/// `act-train doctor ... --json`: its report, and its exit code.
+fn doctor(args: &[&str]) -> (serde_json::Value, Option<i32>) {
+    let mut a = vec!["doctor", "--json", "--frames", "48"];
+    a.extend_from_slice(args);
+    let o = act_train(&a);
+    let v = serde_json::from_slice(&o.stdout).unwrap_or_else(|e| {
+        panic!(
+            "doctor printed no JSON ({e}): {}\n{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        )
+    });
+    (v, o.status.code())
+}
+
+fn check<'a>(report: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
+    report["checks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["check"] == name)
+        .unwrap_or_else(|| panic!("no `{name}` check in {report}"))
+}
+
+/// A copy of checkpoint `src` at `dst` with `edit` applied to its weights.
+fn broken(src: &Path, dst: &Path, edit: impl Fn(&mut act_model::weights::Named)) -> PathBuf {
+    std::fs::create_dir_all(dst).unwrap();
+    for e in std::fs::read_dir(src).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_file() {
+            std::fs::copy(&p, dst.join(p.file_name().unwrap())).unwrap();
+        }
+    }
+    let w = dst.join("model.safetensors");
+    let mut named = act_model::weights::read_safetensors_f32(&w).unwrap();
+    edit(&mut named);
+    act_model::weights::write_safetensors_f32(&w, &named, None).unwrap();
+    dst.to_path_buf()
+}
+
+fn scale(named: &mut act_model::weights::Named, key: &str, by: f32) {
+    let (_, v) = named.get_mut(key).unwrap_or_else(|| panic!("no {key}"));
+    v.iter_mut().for_each(|x| *x *= by);
+}
+
+/// The doctor on a trained run names what it sees, and each checkpoint broken on purpose flips
+/// exactly the check for its failure: a zeroed latent projection (KL 0), a scaled one (KL far
+/// above 5), a zeroed action head (constant actions: exit 1), a zeroed state projection (blind
+/// to that input).
+#[test]
+fn doctor_names_each_broken_checkpoint() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = dataset(tmp.path(), 10);
+    let out = tmp.path().join("run");
+    ok(&run(
+        &ds,
+        &out,
+        &[
+            "--set",
+            "dataset.val_fraction=0.2",
+            "--set",
+            "training.steps=300",
+        ],
+    ));
+    let (healthy, code) = doctor(&[out.to_str().unwrap()]);
+    assert_eq!(code, Some(0), "{healthy}");
+    // The synthetic state follows the action one step behind, so the policy reads it (and, as
+    // the doctor also reports, it learns to ignore the environment state).
+    for name in ["action_spread", "input_use.observation.state"] {
+        assert_eq!(check(&healthy, name)["status"], "ok", "{name}: {healthy}");
+    }
+    // 10 episodes: too few demonstrations.
+    assert_eq!(check(&healthy, "dataset_size")["status"], "warn");
+    assert_eq!(check(&healthy, "dataset_size")["value"], 10.0);
+    for name in ["kl", "val_loss", "undertrained"] {
+        check(&healthy, name);
+    }
+    assert_eq!(healthy["frames"].as_array().unwrap().len(), 48);
+
+    let last = out.join("checkpoints/last");
+    let d = ds.to_str().unwrap();
+    // LeRobot's own checkpoint (tests/fixtures/policy_state: random weights, the same features).
+    let lerobot = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/policy_state");
+    let (r, _) = doctor(&["--checkpoint", lerobot.to_str().unwrap(), "--dataset", d]);
+    assert!(
+        check(&r, "kl")["value"]
+            .as_f64()
+            .is_some_and(f64::is_finite),
+        "{r}"
+    );
+    check(&r, "input_use.observation.environment_state");
+    let run_broken = |name: &str, edit: &dyn Fn(&mut act_model::weights::Named)| {
+        let c = broken(&last, &tmp.path().join(name), edit);
+        doctor(&["--checkpoint", c.to_str().unwrap(), "--dataset", d])
+    };
+    let latent = [
+        "model.vae_encoder_latent_output_proj.weight",
+        "model.vae_encoder_latent_output_proj.bias",
+    ];
+    let (r, _) = run_broken("kl0", &|n| latent.iter().for_each(|k| scale(n, k, 0.0)));
+    let kl = check(&r, "kl");
+    assert_eq!(
+        (kl["status"].as_str(), kl["value"].as_f64()),
+        (Some("warn"), Some(0.0)),
+        "{kl}"
+    );
+    assert!(kl["message"].as_str().unwrap().contains("carries nothing"));
+    let (r, _) = run_broken("kl_high", &|n| {
+        scale(n, latent[0], 30.0);
+        n.get_mut(latent[1])
+            .unwrap()
+            .1
+            .iter_mut()
+            .for_each(|b| *b = 3.0);
+    });
+    let kl = check(&r, "kl");
+    assert!(
+        kl["status"] == "warn" && kl["value"].as_f64().unwrap() > 5.0,
+        "{kl}"
+    );
+    assert!(
+        kl["message"]
+            .as_str()
+            .unwrap()
+            .contains("zero at inference")
+    );
+    let (r, code) = run_broken("constant", &|n| scale(n, "model.action_head.weight", 0.0));
+    assert_eq!(check(&r, "action_spread")["status"], "fail", "{r}");
+    assert_eq!(code, Some(1));
+    let state = [
+        "model.encoder_robot_state_input_proj.weight",
+        "model.encoder_robot_state_input_proj.bias",
+    ];
+    let (r, _) = run_broken("blind", &|n| state.iter().for_each(|k| scale(n, k, 0.0)));
+    let c = check(&r, "input_use.observation.state");
+    assert_eq!(c["status"], "warn", "{c}");
+    assert!(c["value"].as_f64().unwrap() < 1e-6, "{c}");
+}

@@ -99,6 +99,26 @@ enum Command {
         #[arg(long)]
         profile: bool,
     },
+    /// The ACT guide's failure table as checks on a policy and its data: the KL in the guide's
+    /// band, near-constant actions, inputs the policy ignores, too few demonstrations and, for
+    /// a run directory, a rising held-out loss and a loss still falling. Prints a table (or
+    /// JSON with --json) and exits 1 when a check fails.
+    Doctor {
+        /// A run directory: its last checkpoint, the dataset it trained on, its metrics.
+        run: Option<PathBuf>,
+        /// A checkpoint directory (act-rs's or LeRobot's), with --dataset, instead of a run.
+        #[arg(long, conflicts_with = "run", requires = "dataset")]
+        checkpoint: Option<PathBuf>,
+        /// The LeRobot dataset to examine the checkpoint on.
+        #[arg(long, requires = "checkpoint")]
+        dataset: Option<PathBuf>,
+        /// Dataset frames examined, evenly spaced (all when the dataset has fewer).
+        #[arg(long, default_value_t = act_train::doctor::DEFAULT_FRAMES)]
+        frames: usize,
+        /// Print the report as one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -165,6 +185,28 @@ fn main() -> Result<()> {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
                 print!("{}", r.summary());
+            }
+            Ok(())
+        }
+        Some(Command::Doctor {
+            run,
+            checkpoint,
+            dataset,
+            frames,
+            json,
+        }) => {
+            let report = match (run, checkpoint, dataset) {
+                (Some(run), _, _) => act_train::doctor::examine_run(&run, frames)?,
+                (None, Some(c), Some(d)) => act_train::doctor::examine(&c, &d, frames)?,
+                _ => bail!("give a run directory, or --checkpoint and --dataset"),
+            };
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", report.text());
+            }
+            if report.failed() {
+                std::process::exit(1);
             }
             Ok(())
         }
