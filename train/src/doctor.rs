@@ -496,6 +496,28 @@ pub fn examine_run(run: &Path, n_frames: usize) -> Result<Report, TrainError> {
     Ok(report)
 }
 
+/// [`examine_run`] with its report written to `RUN/doctor.json` (what act-train does at the end
+/// of a run).
+pub fn write_run_report(run: &Path, n_frames: usize) -> Result<Report, TrainError> {
+    let report = examine_run(run, n_frames)?;
+    let json =
+        serde_json::to_string_pretty(&report).map_err(|e| TrainError::Invalid(e.to_string()))?;
+    act_data::error::write_atomic(&run.join("doctor.json"), json.as_bytes())?;
+    Ok(report)
+}
+
+/// The message for a KL that stayed outside the guide's band during training.
+pub fn kl_drift_message(kl: f64, since: u64, step: u64) -> String {
+    let side = if kl < KL_BAND[0] {
+        "under the band: the latent carries nothing (posterior collapse); lower kl_weight"
+    } else {
+        "above the band: the decoder leans on z, which is zero at inference; raise kl_weight"
+    };
+    format!(
+        "the KL has stayed outside the guide's band [0.5, 5] nats from step {since} to {step} (now {kl:.3}), {side}"
+    )
+}
+
 /// `val_loss` and `undertrained` from a run's metrics.
 pub fn training_checks(records: &[Record]) -> Vec<Check> {
     let train: Vec<&Record> = records.iter().filter(|r| r.split == "train").collect();

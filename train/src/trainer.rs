@@ -62,6 +62,33 @@ pub struct Outcome {
     pub interrupted: bool,
 }
 
+/// Warns once when the KL (LeRobot's `kld_loss`, nats) has stayed outside the guide's band for a
+/// tenth of the run (at least 100 steps) after the warmup: the doctor's `kl`, seen while there
+/// is still time to change kl_weight.
+#[derive(Default)]
+struct KlWatch {
+    outside_since: Option<u64>,
+    warned: bool,
+}
+
+impl KlWatch {
+    fn observe(&mut self, step: u64, kl: f64, warmup: u64, steps: u64) {
+        let [lo, hi] = crate::doctor::KL_BAND;
+        if self.warned || step <= warmup {
+            return;
+        }
+        if (lo..=hi).contains(&kl) {
+            self.outside_since = None;
+            return;
+        }
+        let since = *self.outside_since.get_or_insert(step);
+        if step - since >= (steps / 10).max(100) {
+            tracing::warn!("{}", crate::doctor::kl_drift_message(kl, since, step));
+            self.warned = true;
+        }
+    }
+}
+
 /// The run's device: Flex on the CPU, or wgpu when built with the `wgpu` feature.
 pub fn device(kind: DeviceKind) -> Result<Device, TrainError> {
     Ok(act_model::runtime::device(match kind {
@@ -326,6 +353,7 @@ impl Run {
         let mut iv = Interval::default();
         let mut last_ckpt: Option<PathBuf> = resume.map(Path::to_path_buf);
         let mut last_loss = f64::NAN;
+        let mut kl_watch = KlWatch::default();
         let mut interrupted = false;
         let batch_size = t.batch_size as f64;
         let end = opts.until.map_or(t.steps, |u| u.min(t.steps));
@@ -404,6 +432,9 @@ impl Run {
                 let secs = iv.started.map_or(0.0, |s| s.elapsed().as_secs_f64());
                 let n = iv.steps as f64;
                 last_loss = iv.loss / n;
+                if kld.is_some() {
+                    kl_watch.observe(done, iv.kld / n, t.warmup_steps, t.steps);
+                }
                 log.write(&Record {
                     step: done,
                     split: "train".into(),
@@ -623,5 +654,31 @@ mod tests {
         let s: std::collections::BTreeSet<u64> = (0..1000).map(|i| step_seed(1000, i)).collect();
         assert_eq!(s.len(), 1000);
         assert_ne!(step_seed(1, 5), step_seed(2, 5));
+    }
+}
+
+#[cfg(test)]
+mod kl_watch_tests {
+    use super::KlWatch;
+
+    /// Outside the band for a tenth of the run after warmup: one warning; back inside resets the
+    /// count; the warmup is not judged.
+    #[test]
+    fn the_kl_warning_waits_for_a_tenth_of_the_run() {
+        let mut w = KlWatch::default();
+        for step in (10..=100).step_by(10) {
+            w.observe(step, 0.01, 100, 2000);
+        }
+        assert_eq!(w.outside_since, None, "the warmup is not judged");
+        for step in (110..=250).step_by(10) {
+            w.observe(step, 0.01, 100, 2000);
+        }
+        assert!(!w.warned, "140 steps of 2000 is under a tenth");
+        w.observe(260, 1.0, 100, 2000);
+        assert_eq!(w.outside_since, None);
+        for step in (270..=470).step_by(10) {
+            w.observe(step, 9.0, 100, 2000);
+        }
+        assert!(w.warned && w.outside_since == Some(270));
     }
 }

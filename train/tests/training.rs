@@ -496,7 +496,11 @@ fn doctor_names_each_broken_checkpoint() {
             "training.steps=300",
         ],
     ));
+    // Training ran the doctor at its end.
+    let at_end: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("doctor.json")).unwrap()).unwrap();
     let (healthy, code) = doctor(&[out.to_str().unwrap()]);
+    assert_eq!(at_end["checks"].as_array().unwrap().len(), 7, "{at_end}");
     assert_eq!(code, Some(0), "{healthy}");
     // The synthetic state follows the action one step behind, so the policy reads it (and, as
     // the doctor also reports, it learns to ignore the environment state).

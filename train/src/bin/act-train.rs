@@ -61,6 +61,9 @@ struct RunArgs {
     /// uninterrupted run (e.g. to evaluate the policy between segments).
     #[arg(long, value_name = "STEP")]
     until: Option<u64>,
+    /// Skip `act-train doctor` at the end of the run (it writes RUN/doctor.json).
+    #[arg(long)]
+    no_doctor: bool,
 }
 
 #[derive(Subcommand)]
@@ -248,10 +251,36 @@ fn run(a: RunArgs) -> Result<()> {
             until: a.until,
         },
     )?;
+    // The guide's failure table on the finished run, beside its checkpoints.
+    let finished = !out.interrupted && out.steps_done >= out.steps_total;
+    let doctor = if finished && !a.no_doctor {
+        match act_train::doctor::write_run_report(&out.run_dir, act_train::doctor::DEFAULT_FRAMES) {
+            Ok(report) => {
+                if !a.json && !a.quiet {
+                    eprint!("{}", report.text());
+                }
+                for c in report
+                    .checks
+                    .iter()
+                    .filter(|c| c.status != act_train::doctor::Status::Ok)
+                {
+                    tracing::warn!("doctor: {}: {}", c.check, c.message);
+                }
+                Some(out.run_dir.join("doctor.json"))
+            }
+            Err(e) => {
+                tracing::warn!("act-train doctor could not examine the run: {e}");
+                None
+            }
+        }
+    } else {
+        None
+    };
     if a.json {
         println!(
             "{}",
             serde_json::json!({
+                "doctor": doctor,
                 "run_dir": out.run_dir,
                 "checkpoint": out.last_checkpoint,
                 "steps": out.steps_done,
