@@ -4,9 +4,9 @@
 # recipe (configs/aloha_sim_state.toml), evaluate it on 50 seeded episodes (action queue, then
 # temporal ensembling 0.01), and print the success rates. Everything lands in out/main-job/:
 #   transfer_cube/        the recorded LeRobot v3.0 dataset (+ .audit.json)
-#   train/                metrics.jsonl, loss.png, checkpoints/
+#   train/                metrics.jsonl, loss.png, doctor.json, checkpoints/
 #   eval/, eval_ensemble/ eval.json, summary.png, videos/
-#   report/               metrics.jsonl, loss.png, eval.json, summary.png, videos, report.json
+#   report/               metrics.jsonl, loss.png, doctor.json, eval.json, summary.png, videos, report.json
 # Restartable: a second run reuses the dataset, resumes or skips the training, redoes only what
 # is missing. MAIN_JOB_STEPS overrides the training steps (for a quick look).
 set -euo pipefail
@@ -74,10 +74,14 @@ JSON
 rep=$out/report
 rm -rf "$rep" && mkdir -p "$rep"
 cp "$train/metrics.jsonl" "$train/loss.png" "$out/report.json" "$rep/"
+# The doctor's report, written by act-train at the end of the run (a resumed run that was
+# already finished gets one now).
+[ -f "$train/doctor.json" ] || "$bin/act-train" doctor "$train" --json > "$train/doctor.json" || true
+cp "$train/doctor.json" "$rep/"
 cp "$out/eval/eval.json" "$out/eval/summary.png" "$rep/"
 cp "$out/eval_ensemble/eval.json" "$rep/eval_ensemble.json"
 cp "$out/eval_ensemble/summary.png" "$rep/summary_ensemble.png"
 cp -r "$out/eval/videos" "$rep/videos"
 stamp "done"
 echo "transfer cube, state-only ACT, 50 episodes: success $q (action queue), $e (temporal ensembling 0.01)"
-echo "report: $rep/ (metrics.jsonl, loss.png, eval.json, summary.png, videos/)"
+echo "report: $rep/ (metrics.jsonl, loss.png, doctor.json, eval.json, summary.png, videos/)"

@@ -163,6 +163,10 @@ pub fn rollout(
         Execution::Ensemble { .. } => None,
     };
     let mut jumps = BoundaryJumps::default();
+    // The deployment checks of the rendered frames (an in-process policy: a server checks its
+    // own), and what the run found wrong.
+    let mut camera_check = policy.camera_check();
+    let mut warnings = Vec::new();
     for k in 0..cfg.episodes {
         let seed = cfg.seed + k as u64;
         let record_video = k < cfg.videos;
@@ -192,7 +196,16 @@ pub fn rollout(
         let mut prev: Option<Vec<f32>> = None;
         for t_step in 0..cfg.max_steps {
             let t = Instant::now();
-            let a = policy.select_action(&observation(&cams, &obs))?;
+            let o = observation(&cams, &obs);
+            for w in camera_check
+                .as_mut()
+                .map(|c| c.observe(&o))
+                .unwrap_or_default()
+            {
+                tracing::warn!("{w}");
+                warnings.push(w);
+            }
+            let a = policy.select_action(&o)?;
             step_ms.push(t.elapsed().as_secs_f64() * 1e3);
             fingerprint.add(&a);
             if let (Some(p), Some(period)) = (&prev, period) {
@@ -257,7 +270,6 @@ pub fn rollout(
         )
     };
     let chunk_boundary_ratio = jumps.ratio();
-    let mut warnings = Vec::new();
     if let Some(r) = chunk_boundary_ratio.filter(|r| *r > JERKY_RATIO) {
         let w = format!(
             "execution is jerky at chunk boundaries: the actions change {r:.1} times as much where a new chunk begins as between (above {JERKY_RATIO}); execute with temporal ensembling (--ensemble 0.01) or re-query more often (--query-freq)"

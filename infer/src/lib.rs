@@ -9,6 +9,7 @@
 
 pub mod bench;
 pub mod blend;
+pub mod camera_check;
 pub mod checkpoint;
 pub mod ensemble;
 pub mod execution;
@@ -64,11 +65,20 @@ pub trait Controller {
     /// Call at every episode start.
     fn reset(&mut self) -> Result<(), InferError>;
     fn select_action(&mut self, obs: &Observation) -> Result<Vec<f32>, InferError>;
+    /// The deployment checks of the frames it is given, where the controller knows the
+    /// training statistics (an in-process policy; a server checks its own frames).
+    fn camera_check(&self) -> Option<camera_check::CameraCheck> {
+        None
+    }
 }
 
 impl Controller for Policy {
     fn cameras(&self) -> &checkpoint::CameraShapes {
         Policy::cameras(self)
+    }
+
+    fn camera_check(&self) -> Option<camera_check::CameraCheck> {
+        Some(Policy::camera_check(self))
     }
 
     fn env_state_dim(&self) -> Option<usize> {

@@ -550,7 +550,9 @@ pub enum Reply {
     Reset,
 }
 
-pub fn encode_reply(reply: &Reply, timing: Timing) -> Vec<u8> {
+/// A reply frame; `warnings` (the connection's new deployment warnings, [`crate::camera_check`])
+/// go in a `warnings` list when there are some.
+pub fn encode_reply(reply: &Reply, timing: Timing, warnings: &[String]) -> Vec<u8> {
     let mut e = match reply {
         Reply::Chunk(c) => {
             let dim = c.first().map_or(0, Vec::len);
@@ -564,6 +566,10 @@ pub fn encode_reply(reply: &Reply, timing: Timing) -> Vec<u8> {
         Reply::Reset => vec![(RESET, Value::Boolean(true))],
     };
     e.push(("server_timing", timing.to_value()));
+    if !warnings.is_empty() {
+        let w = warnings.iter().map(|s| Value::from(s.as_str())).collect();
+        e.push(("warnings", Value::Array(w)));
+    }
     wire::encode(&wire::map(e))
 }
 

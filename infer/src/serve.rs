@@ -34,6 +34,7 @@ use tokio_tungstenite::tungstenite::protocol::{CloseFrame, WebSocketConfig};
 use tokio_tungstenite::tungstenite::{Error as WsError, Message};
 use tracing::{debug, info, warn};
 
+use crate::camera_check::CameraCheck;
 use crate::execution::{Chunk, Execution, Executor};
 use crate::protocol::{self, Metadata, Reply, ServeMode, Timing};
 use crate::{InferError, Observation, Policy};
@@ -175,6 +176,7 @@ fn start_workers(
         crossbeam_channel::Sender<Job>,
         act_model::ActConfig,
         crate::checkpoint::CameraShapes,
+        CameraCheck,
     ),
     InferError,
 > {
@@ -196,8 +198,13 @@ fn start_workers(
                 };
                 // The first forward pays one-time costs (position embeddings, scratch): not a client.
                 let warm = policy.predict_chunk(&crate::bench::observation(&policy));
-                let _ =
-                    ready_tx.send(warm.map(|_| (policy.config.clone(), policy.cameras().clone())));
+                let _ = ready_tx.send(warm.map(|_| {
+                    (
+                        policy.config.clone(),
+                        policy.cameras().clone(),
+                        policy.camera_check(),
+                    )
+                }));
                 for job in rx.iter() {
                     let waited = job.queued.elapsed();
                     let t = Instant::now();
@@ -227,8 +234,8 @@ fn start_workers(
             .map_err(|_| serve_err("an inference worker died while loading"))??;
         described.get_or_insert(d);
     }
-    let (config, cameras) = described.ok_or_else(|| serve_err("no inference worker"))?;
-    Ok((jobs, config, cameras))
+    let (config, cameras, check) = described.ok_or_else(|| serve_err("no inference worker"))?;
+    Ok((jobs, config, cameras, check))
 }
 
 async fn wait(rx: Pending) -> Result<(Chunk, Timing), String> {
@@ -250,6 +257,8 @@ struct Shared {
     idle_timeout: Option<Duration>,
     warm_ahead: usize,
     prefetch: usize,
+    /// The frame checks each connection starts from.
+    camera_check: CameraCheck,
 }
 
 type Pending = oneshot::Receiver<Result<(Chunk, Timing), String>>;
@@ -284,7 +293,7 @@ impl Shared {
 
 /// Runs the server until SIGINT or SIGTERM; `on_listening` gets the bound address first.
 pub fn run(cfg: ServeConfig, on_listening: impl FnOnce(SocketAddr)) -> Result<(), InferError> {
-    let (jobs, config, cameras) = start_workers(&cfg)?;
+    let (jobs, config, cameras, camera_check) = start_workers(&cfg)?;
     let execution = execution(&cfg, config.chunk_size, config.n_action_steps)?;
     let f = &config.features;
     let meta = Metadata {
@@ -321,6 +330,7 @@ pub fn run(cfg: ServeConfig, on_listening: impl FnOnce(SocketAddr)) -> Result<()
         idle_timeout: cfg.idle_timeout,
         warm_ahead: cfg.warm_ahead,
         prefetch: cfg.prefetch,
+        camera_check,
     });
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -618,6 +628,7 @@ async fn session(ws: &mut Ws, peer: SocketAddr, shared: &Shared, mut stop: watch
         prefetched: None,
     });
     let mut prev_total = None;
+    let mut camera_check = shared.camera_check.clone();
     loop {
         if *stop.borrow() {
             close(ws, CloseCode::Away, "server shutting down").await;
@@ -672,7 +683,8 @@ async fn session(ws: &mut Ws, peer: SocketAddr, shared: &Shared, mut stop: watch
             }
         };
         let start = Instant::now();
-        match respond(&frame, shared, executor.as_mut(), prev_total).await {
+        let checks = (&mut camera_check, peer);
+        match respond(&frame, shared, executor.as_mut(), prev_total, checks).await {
             Ok(reply) => {
                 if !send(ws, reply).await {
                     return;
@@ -700,9 +712,17 @@ async fn respond(
     shared: &Shared,
     step: Option<&mut Step>,
     prev_total_ms: Option<f64>,
+    (camera_check, peer): (&mut CameraCheck, SocketAddr),
 ) -> Result<Vec<u8>, String> {
     let t0 = Instant::now();
     let req = protocol::decode_request(frame, &shared.meta)?;
+    let warnings = match &req.observation {
+        Some(obs) => camera_check.observe(obs),
+        None => Vec::new(),
+    };
+    for w in &warnings {
+        warn!("{peer}: {w}");
+    }
     let decode_ms = ms(t0.elapsed());
     let mut timing = Timing::default();
     let reply = match (step, req.observation) {
@@ -769,5 +789,5 @@ async fn respond(
     timing.decode_ms = decode_ms;
     timing.prev_total_ms = prev_total_ms;
     timing.total_ms = ms(t0.elapsed());
-    Ok(protocol::encode_reply(&reply, timing))
+    Ok(protocol::encode_reply(&reply, timing, &warnings))
 }

@@ -646,3 +646,47 @@ fn prefetch_continues_from_the_chunk_predicted_ahead() {
         String::from_utf8_lossy(&out.stderr).contains("--prefetch applies to the action queue")
     );
 }
+
+/// The guide's camera mismatch at deployment: frames of another aspect than the checkpoint's get
+/// a warning once per connection, in the reply's `warnings` and in the server's log; a new
+/// connection is warned again.
+#[test]
+fn a_distorting_camera_is_warned_once_per_connection() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ckpt = vision_checkpoint(tmp.path(), None);
+    let s = Server::start(&ckpt, &[], tmp.path());
+    let warnings = |ws: &mut RawWs, obs: &Observation| -> Vec<String> {
+        ws.send(Message::Binary(
+            act_infer::protocol::encode_observation(obs, false).into(),
+        ))
+        .unwrap();
+        let Message::Binary(b) = ws.read().unwrap() else {
+            panic!("expected a reply")
+        };
+        let v = rmpv::decode::read_value(&mut &b[..]).unwrap();
+        let m = v.as_map().unwrap();
+        m.iter()
+            .find(|(k, _)| k.as_str() == Some("warnings"))
+            .map(|(_, w)| {
+                w.as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|s| s.as_str().unwrap().to_string())
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    // The checkpoint is 48x64 (4:3); these frames are 36x64 (16:9).
+    let wide = camera_obs(0, 36, 64);
+    for _ in 0..2 {
+        let mut ws = raw_connect(&s.url);
+        let w = warnings(&mut ws, &wide);
+        assert!(w.len() == 1 && w[0].contains("distorts"), "{w:?}");
+        assert!(
+            warnings(&mut ws, &wide).is_empty(),
+            "warned twice on one connection"
+        );
+        assert!(warnings(&mut ws, &camera_obs(1, 48, 64)).is_empty());
+    }
+    assert!(s.log().contains("crop or pad"), "{}", s.log());
+}
