@@ -12,7 +12,7 @@
 use std::collections::BTreeMap;
 
 use crate::checkpoint::CameraShapes;
-use crate::policy::{Image, Observation, Pixels};
+use crate::policy::{Image, Observation, Pixels, Policy};
 
 /// The largest relative difference of aspect ratios that is not a distortion.
 pub const ASPECT_TOLERANCE: f64 = 0.02;
@@ -63,6 +63,23 @@ impl CameraCheck {
                 })
                 .collect(),
         }
+    }
+
+    /// The checks of the frames given to `policy`, with each camera's training mean and std
+    /// where its checkpoint normalizes the camera by MEAN_STD.
+    pub fn for_policy(policy: &Policy) -> Self {
+        Self::new(policy.cameras(), |key| {
+            let a = policy.input_normalization(key)?;
+            // MEAN_STD is `(x - mean) / (std + eps)`: sub and div, nothing else.
+            let mean_std = !a.is_identity()
+                && a.mul.iter().all(|&m| m == 1.0)
+                && a.add.iter().all(|&v| v == 0.0);
+            if !mean_std || a.sub.len() < 3 {
+                return None;
+            }
+            let three = |v: &[f32]| [v[0] as f64, v[1] as f64, v[2] as f64];
+            Some((three(&a.sub), three(&a.div)))
+        })
     }
 
     /// Looks at one observation's frames; returns the warnings it raised (each at most once per

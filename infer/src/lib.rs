@@ -78,7 +78,7 @@ impl Controller for Policy {
     }
 
     fn camera_check(&self) -> Option<camera_check::CameraCheck> {
-        Some(Policy::camera_check(self))
+        Some(camera_check::CameraCheck::for_policy(self))
     }
 
     fn env_state_dim(&self) -> Option<usize> {

@@ -2,7 +2,6 @@
 //! optional environment state, camera images as uint8 HxWx3 or float 3xHxW in [0, 1], of any
 //! size); actions go out in robot units, one a tick through the [`Executor`].
 
-use crate::camera_check::CameraCheck;
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -375,21 +374,9 @@ impl Policy {
         }
     }
 
-    /// The deployment checks of the frames given to this policy ([`CameraCheck`]), with each
-    /// camera's training mean and std where the checkpoint normalizes it by MEAN_STD.
-    pub fn camera_check(&self) -> CameraCheck {
-        CameraCheck::new(&self.cameras, |key| {
-            let a = self.norm.inputs.get(key)?;
-            // MEAN_STD is `(x - mean) / (std + eps)`: sub and div, nothing else.
-            let mean_std = !a.is_identity()
-                && a.mul.iter().all(|&m| m == 1.0)
-                && a.add.iter().all(|&v| v == 0.0);
-            if !mean_std || a.sub.len() < 3 {
-                return None;
-            }
-            let three = |v: &[f32]| [v[0] as f64, v[1] as f64, v[2] as f64];
-            Some((three(&a.sub), three(&a.div)))
-        })
+    /// How the input `key` is normalized before the network, when it is.
+    pub fn input_normalization(&self, key: &str) -> Option<&act_model::normalize::Affine> {
+        self.norm.inputs.get(key)
     }
 
     /// Actions in robot units (any number of `[A]` rows back to back) to the model's normalized

@@ -202,7 +202,7 @@ fn start_workers(
                     (
                         policy.config.clone(),
                         policy.cameras().clone(),
-                        policy.camera_check(),
+                        CameraCheck::for_policy(&policy),
                     )
                 }));
                 for job in rx.iter() {

@@ -414,7 +414,7 @@ pub fn examine(ckpt: &Path, dataset: &Path, n_frames: usize) -> Result<Report, T
 
     // A fixed derangement: each frame takes the input of the frame half the set away.
     let n = frames.frames.len();
-    let from: Vec<usize> = (0..n).map(|i| (i + n / 2.max(1)) % n).collect();
+    let from: Vec<usize> = (0..n).map(|i| (i + n / 2) % n).collect();
     let baseline: f64 = (0..n)
         .map(|i| chunk_distance(&policy, &chunks[i], &chunks[from[i]]))
         .sum::<f64>()
