@@ -14,6 +14,14 @@ pub struct ActLoss {
     pub kld: Option<Tensor<1>>,
 }
 
+/// The latent's KL divergence from N(0, I) in nats, summed over the latent dimensions and
+/// averaged over the batch: LeRobot's `mean_kld` (its `kld_loss`), `[1]`.
+pub fn kl_divergence(l: &Latent) -> Tensor<1> {
+    let lv = l.log_sigma_x2.clone();
+    let per = (lv.clone() + 1.0 - l.mu.clone().powi_scalar(2) - lv.exp()) * -0.5;
+    per.sum_dim(1).mean()
+}
+
 /// `target`, `pred`: `[B, chunk, A]`; `action_is_pad`: `[B, chunk]`.
 pub fn act_loss(
     target: Tensor<3>,
@@ -27,11 +35,7 @@ pub fn act_loss(
     let abs = (target - pred).abs() * valid.clone();
     let n_valid = (valid.sum() * a as f32).clamp_min(1.0);
     let l1 = abs.sum() / n_valid;
-    let kld = latent.map(|l| {
-        let lv = l.log_sigma_x2.clone();
-        let per = (lv.clone() + 1.0 - l.mu.clone().powi_scalar(2) - lv.exp()) * -0.5;
-        per.sum_dim(1).mean()
-    });
+    let kld = latent.map(kl_divergence);
     let loss = match &kld {
         Some(k) => l1.clone() + k.clone() * kl_weight,
         None => l1.clone(),

@@ -211,6 +211,13 @@ fn check_case(case: &str) {
         let err = max_abs(&got, io.vals(name));
         assert!(err <= 1e-4, "{case}: {name} {got:?} vs {:?}", io.vals(name));
     }
+    // The KL act-train doctor reports, against LeRobot's `mean_kld` (its kld_loss).
+    let kl = values(act_model::loss::kl_divergence(&latent))[0] as f64;
+    let want = io.vals("train.kld")[0] as f64;
+    assert!(
+        ((kl - want) / want.abs().max(1e-12)).abs() <= 1e-4,
+        "{case}: KL {kl} vs LeRobot's mean_kld {want}"
+    );
     let grads = loss.loss.backward();
     let g1 = |t: Tensor<1>| values(t.grad(&grads).expect("has a gradient"));
     let lin_t = |l: &burn::nn::Linear| -> Vec<f32> {

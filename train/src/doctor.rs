@@ -281,18 +281,12 @@ impl Frames {
             let action = Tensor::<3>::from_data(TensorData::new(action, [b, c, a]), device);
             let pad = Tensor::<2, Bool>::from_data(TensorData::new(pad, [b, c]), device);
             let latent = vae.forward(input.state.as_ref(), action, pad);
-            let vals = |t: Tensor<2>| -> Result<Vec<f32>, TrainError> {
-                t.into_data()
-                    .try_into_vec::<f32>()
-                    .map_err(|e| TrainError::Invalid(format!("{e:?}")))
-            };
-            let (mu, lv) = (vals(latent.mu)?, vals(latent.log_sigma_x2)?);
-            // -0.5 (1 + log σ² - μ² - σ²), summed over the latent.
-            total += mu
-                .iter()
-                .zip(&lv)
-                .map(|(&m, &l)| -0.5 * (1.0 + l as f64 - (m as f64).powi(2) - (l as f64).exp()))
-                .sum::<f64>();
+            let kl = act_model::loss::kl_divergence(&latent)
+                .into_data()
+                .try_into_vec::<f32>()
+                .map_err(|e| TrainError::Invalid(format!("{e:?}")))?;
+            // The batch's mean, weighted by its frames.
+            total += kl.first().copied().unwrap_or(f32::NAN) as f64 * b as f64;
         }
         Ok(Some(total / n.max(1) as f64))
     }
