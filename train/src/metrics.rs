@@ -123,6 +123,8 @@ fn draw_loss(records: &[Record], out: &Path, file: &Path, title: &str) -> Result
         ),
         ("train L1", series("train", |r| r.l1), RGBColor(44, 160, 44)),
         ("val loss", series("val", |r| r.loss), RGBColor(214, 39, 40)),
+        // The held-out L1 is what `act-train doctor`'s val_loss judges.
+        ("val L1", series("val", |r| r.l1), RGBColor(255, 127, 14)),
     ];
     let all: Vec<&(f64, f64)> = lines.iter().flat_map(|l| l.1.iter()).collect();
     if all.is_empty() {
