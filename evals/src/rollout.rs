@@ -346,17 +346,14 @@ fn draw_summary(r: &RolloutReport, out: &Path, file: &Path) -> Result<(), EvalEr
     let root = root
         .titled(
             &format!(
-                "{}: success {:.0}% (95% CI {:.0}-{:.0}%) of {} episodes ({mode}){}",
+                "{}: success {:.0}% (95% CI {:.0}-{:.0}%) of {} episodes ({mode})",
                 r.task.name(),
                 r.success_rate * 100.0,
                 r.success_ci95[0] * 100.0,
                 r.success_ci95[1] * 100.0,
                 r.episodes.len(),
-                r.chunk_boundary_ratio
-                    .map(|b| format!(", chunk boundary ratio {b:.2}"))
-                    .unwrap_or_default()
             ),
-            ("sans-serif", 20),
+            ("sans-serif", 18),
         )
         .map_err(|e| err(&e))?;
     let (left, right) = root.split_horizontally(400);
@@ -393,7 +390,13 @@ fn draw_summary(r: &RolloutReport, out: &Path, file: &Path) -> Result<(), EvalEr
     let n = r.episodes.len().max(1);
     let mut c2 = ChartBuilder::on(&right)
         .caption(
-            format!("max reward per episode (mean return {:.1})", r.mean_return),
+            format!(
+                "max reward per episode (mean return {:.1}{})",
+                r.mean_return,
+                r.chunk_boundary_ratio
+                    .map(|b| format!(", chunk boundary ratio {b:.2}"))
+                    .unwrap_or_default()
+            ),
             ("sans-serif", 16),
         )
         .margin(12)

@@ -102,7 +102,7 @@ impl Report {
                 Status::Fail => "FAIL",
             };
             let value = c.value.map_or("-".to_string(), |v| format!("{v:.3}"));
-            s += &format!("{status:<5} {:<36} {value:>9}  {}\n", c.check, c.message);
+            s += &format!("{status:<5} {:<40} {value:>9}  {}\n", c.check, c.message);
         }
         s
     }
