@@ -145,7 +145,11 @@ impl Frames {
             chunk_size: c.chunk_size,
             n_obs_steps: 1,
         };
-        let src = DirectFrames::new(ds, None);
+        // Frames at the policy's camera size, resized as training's frame cache resizes them
+        // (a recipe's `dataset.image_size`).
+        let mut sizes = policy.cameras().iter().map(|(_, [_, h, w])| (*h, *w));
+        let size = sizes.next().filter(|s| sizes.all(|o| o == *s));
+        let src = DirectFrames::new(ds, size);
         let mut keys: Vec<(String, Vec<usize>)> = Vec::new();
         if let Some(d) = c.features.state_dim {
             keys.push((STATE.into(), vec![d]));
