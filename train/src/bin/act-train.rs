@@ -198,6 +198,9 @@ fn main() -> Result<()> {
             frames,
             json,
         }) => {
+            if frames == 0 {
+                bail!("--frames must be at least 1");
+            }
             let report = match (run, checkpoint, dataset) {
                 (Some(run), _, _) => act_train::doctor::examine_run(&run, frames)?,
                 (None, Some(c), Some(d)) => act_train::doctor::examine(&c, &d, frames)?,
