@@ -104,6 +104,21 @@ impl DataError {
     }
 }
 
+/// A command's exit: success, or `Error: ` and the error with each cause once ([`report`]) on
+/// stderr, and exit code 1.
+pub fn exit_code<E>(r: std::result::Result<(), E>) -> std::process::ExitCode
+where
+    E: AsRef<dyn std::error::Error + Send + Sync + 'static>,
+{
+    match r {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("Error: {}", report(e.as_ref()));
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
 /// An error and its causes in one line, each cause once: our errors already print their
 /// source (`PATH: No space left on device`), which a plain walk of the chain would repeat.
 pub fn report(e: &(dyn std::error::Error + 'static)) -> String {

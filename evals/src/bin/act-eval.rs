@@ -185,7 +185,12 @@ fn device(d: DeviceArg) -> Result<Device> {
     })?)
 }
 
-fn main() -> Result<()> {
+/// Errors are printed with each cause once (our errors already show their source).
+fn main() -> std::process::ExitCode {
+    act_data::error::exit_code(cli_main())
+}
+
+fn cli_main() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),

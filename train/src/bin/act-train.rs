@@ -133,7 +133,12 @@ enum Format {
 #[global_allocator]
 static ALLOC: act_model::cpu::profile::TimedAlloc = act_model::cpu::profile::TimedAlloc;
 
-fn main() -> Result<()> {
+/// Errors are printed with each cause once (our errors already show their source).
+fn main() -> std::process::ExitCode {
+    act_data::error::exit_code(cli_main())
+}
+
+fn cli_main() -> Result<()> {
     act_train::keep_freed_memory();
     act_model::cpu::isa::check_env().map_err(anyhow::Error::msg)?;
     tracing_subscriber::fmt()
