@@ -29,11 +29,7 @@ pub fn draw_png<E: From<DataError>>(
     out: &Path,
     draw: impl FnOnce(&Path) -> std::result::Result<(), E>,
 ) -> std::result::Result<(), E> {
-    let dir = out
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+    let dir = crate::error::create_parent(out)?;
     let file = tempfile::Builder::new()
         .prefix(".")
         .suffix(".png")

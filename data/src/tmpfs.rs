@@ -77,27 +77,47 @@ impl Tmpfs {
     /// Every path under the mount but the filler, relative to it, sorted: what a failed write
     /// left behind.
     pub fn contents(&self) -> Vec<PathBuf> {
-        let mut out = Vec::new();
-        let mut stack = vec![self.path().to_path_buf()];
-        while let Some(dir) = stack.pop() {
-            let Ok(entries) = std::fs::read_dir(&dir) else {
-                continue;
-            };
-            for e in entries.flatten() {
-                let p = e.path();
-                if p.is_dir() {
-                    stack.push(p.clone());
-                }
-                if let Ok(rel) = p.strip_prefix(self.path())
-                    && rel != Path::new("filler")
-                {
-                    out.push(rel.to_path_buf());
-                }
-            }
-        }
-        out.sort();
-        out
+        walk(self.path())
+            .into_iter()
+            .filter_map(|p| Some(p.strip_prefix(self.path()).ok()?.to_path_buf()))
+            .filter(|rel| rel != Path::new("filler"))
+            .collect()
     }
+}
+
+/// Every file and directory under `dir`, sorted.
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p.clone());
+            }
+            out.push(p);
+        }
+    }
+    out.sort();
+    out
+}
+
+/// The files (not directories) under `dir`, sorted.
+pub fn files_under(dir: &Path) -> Vec<PathBuf> {
+    walk(dir).into_iter().filter(|p| p.is_file()).collect()
+}
+
+/// The bytes of `path`: a file's length, or the sum over the files under a directory.
+pub fn bytes_under(path: &Path) -> u64 {
+    let files = if path.is_dir() {
+        files_under(path)
+    } else {
+        vec![path.to_path_buf()]
+    };
+    files
+        .iter()
+        .map(|p| std::fs::metadata(p).map_or(0, |m| m.len()))
+        .sum()
 }
 
 impl Drop for Tmpfs {

@@ -172,11 +172,7 @@ impl DatasetWriter {
                 config.fps
             )));
         }
-        let parent = dest
-            .parent()
-            .filter(|p| !p.as_os_str().is_empty())
-            .unwrap_or(Path::new("."));
-        std::fs::create_dir_all(parent).map_err(|e| DataError::io(parent, e))?;
+        let parent = crate::error::create_parent(&dest)?;
         let tmp = tempfile::Builder::new()
             .prefix(".act-data-writing-")
             .tempdir_in(parent)

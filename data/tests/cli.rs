@@ -333,18 +333,6 @@ fn topics_and_rosbag_convert_through_the_command() {
     );
 }
 
-/// Bytes under `path` (a file or a directory tree).
-fn bytes_under(path: &std::path::Path) -> u64 {
-    if path.is_dir() {
-        std::fs::read_dir(path)
-            .unwrap()
-            .map(|e| bytes_under(&e.unwrap().path()))
-            .sum()
-    } else {
-        std::fs::metadata(path).map(|m| m.len()).unwrap_or(0)
-    }
-}
-
 /// Runs one act-data command whose output is `out` (its path inside `{dir}`), three ways:
 /// onto a roomy disk (to learn the output's size), onto a full tmpfs with half that size free,
 /// and onto the same tmpfs once the space is freed. On the full disk it must fail, say "no space
@@ -365,7 +353,7 @@ fn full_disk_loses_nothing(what: &str, args: &[&str], out: &str) {
         "{what}: {}",
         String::from_utf8_lossy(&ok.stderr)
     );
-    let size = bytes_under(&roomy.path().join(out));
+    let size = act_data::tmpfs::bytes_under(&roomy.path().join(out));
     assert!(size > 0, "{what}: wrote nothing");
     let Some(fs) = act_data::tmpfs::Tmpfs::mount(size * 2 + (1 << 20)) else {
         return;
@@ -395,7 +383,7 @@ fn full_disk_loses_nothing(what: &str, args: &[&str], out: &str) {
         "{what}, with the space freed: {}",
         String::from_utf8_lossy(&freed.stderr)
     );
-    assert!(bytes_under(&fs.path().join(out)) > 0);
+    assert!(act_data::tmpfs::bytes_under(&fs.path().join(out)) > 0);
 }
 
 /// Every importer, the RLDS export, the fixed copies of validate and audit, and the sample and

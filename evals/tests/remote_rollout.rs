@@ -113,20 +113,6 @@ fn remote_rollout_matches_in_process() {
     );
 }
 
-/// Files (not directories) under `dir`.
-fn files_under(dir: &Path) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
-        let p = e.path();
-        if p.is_dir() {
-            out.extend(files_under(&p));
-        } else if p.file_name().is_some_and(|n| n != "filler") {
-            out.push(p);
-        }
-    }
-    out
-}
-
 /// An eval report and its video onto a full disk (a real tmpfs; skipped where mounting is not
 /// allowed): the rollout fails naming the path and the full disk, and every file it leaves is
 /// whole (no half-written report, video or plot); with the space freed it writes them all.
@@ -151,17 +137,14 @@ fn a_full_disk_leaves_no_half_written_report_or_video() {
         "{}",
         String::from_utf8_lossy(&ok.stderr)
     );
-    let written = files_under(roomy.path());
+    let written = act_data::tmpfs::files_under(roomy.path());
     assert!(written.iter().any(|p| p.ends_with("eval.json")));
     assert!(
         written
             .iter()
             .any(|p| p.extension().is_some_and(|e| e == "mp4"))
     );
-    let size: u64 = written
-        .iter()
-        .map(|p| std::fs::metadata(p).unwrap().len())
-        .sum();
+    let size = act_data::tmpfs::bytes_under(roomy.path());
     let Some(fs) = act_data::tmpfs::Tmpfs::mount(size * 2 + (1 << 20)) else {
         return;
     };
@@ -179,8 +162,14 @@ fn a_full_disk_leaves_no_half_written_report_or_video() {
     );
     // What was written before the disk filled is whole: a report that parses, files that are
     // byte for byte the roomy run's (the rollout is seeded).
-    for p in files_under(fs.path()) {
-        let rel = p.strip_prefix(&out).unwrap();
+    for rel in fs.contents() {
+        let p = fs.path().join(&rel);
+        if !p.is_file() {
+            continue;
+        }
+        let rel = rel
+            .strip_prefix("eval")
+            .expect("only the rollout's directory is written");
         let bytes = std::fs::read(&p).unwrap();
         if rel.extension().is_some_and(|e| e == "json") {
             serde_json::from_slice::<serde_json::Value>(&bytes)

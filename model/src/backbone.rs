@@ -309,11 +309,8 @@ fn conv_weights(conv: &Conv2d) -> Result<ConvWeights, ModelError> {
 mod tests {
     use super::*;
     use crate::cpu::trunk::CpuVisionTrunk;
+    use crate::testing::vals;
     use burn::tensor::{Distribution, TensorData};
-
-    fn vals<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.into_data().try_into_vec::<f32>().unwrap()
-    }
 
     /// Bit equality, naming the first element that differs (not the whole tensor).
     fn same(a: Vec<f32>, b: Vec<f32>, what: &str) {

@@ -23,6 +23,8 @@ pub mod loss;
 pub mod normalize;
 pub mod position;
 pub mod runtime;
+#[cfg(test)]
+mod testing;
 pub mod transformer;
 pub mod weights;
 

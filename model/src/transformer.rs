@@ -532,16 +532,8 @@ impl Decoder {
 mod tests {
     use super::*;
     use crate::config::ActFeatures;
+    use crate::testing::{max_err, vals};
     use burn::tensor::{Distribution, TensorData};
-
-    fn vals<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.into_data().try_into_vec::<f32>().unwrap()
-    }
-
-    fn max_err(a: &[f32], b: &[f32]) -> f32 {
-        assert_eq!(a.len(), b.len());
-        a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()))
-    }
 
     /// `forward_first` is `forward` and then the first rows, in the output and in every
     /// gradient, post-norm and pre-norm, with padded keys: the rows it leaves out reach nothing.

@@ -327,11 +327,7 @@ pub fn read_state(ckpt: &Path) -> Result<TrainingState, TrainError> {
 
 /// Copies the files LeRobot loads into `out` (written in a temporary directory, then renamed).
 pub fn export_lerobot(ckpt: &Path, out: &Path) -> Result<(), TrainError> {
-    let parent = out
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).map_err(io(parent))?;
+    let parent = act_data::error::create_parent(out)?;
     if out.exists() {
         return Err(TrainError::Invalid(format!(
             "{}: exists; export writes a new directory",

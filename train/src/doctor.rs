@@ -627,13 +627,7 @@ mod tests {
             split: split.into(),
             loss,
             l1,
-            kld: None,
-            grad_norm: None,
-            lr: None,
-            lr_backbone: None,
-            samples_per_s: None,
-            data_wait: None,
-            epoch: None,
+            ..Default::default()
         }
     }
 

@@ -362,21 +362,6 @@ fn export_lerobot_round_trips() {
     assert!(!again.status.success());
 }
 
-/// Bytes under a directory.
-fn bytes_under(path: &Path) -> u64 {
-    std::fs::read_dir(path)
-        .unwrap()
-        .map(|e| {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                bytes_under(&p)
-            } else {
-                std::fs::metadata(&p).map_or(0, |m| m.len())
-            }
-        })
-        .sum()
-}
-
 /// A disk that fills while training (a real tmpfs; skipped where mounting is not allowed): the
 /// next checkpoint fails with its path and "no space left", the one before stays whole and
 /// loads, no half-written checkpoint is left, and `--resume` once space is freed finishes the
@@ -403,7 +388,7 @@ fn a_full_disk_loses_no_checkpoint_and_resume_finishes_the_run() {
     first.extend(["--until", "10"]);
     ok(&run(&ds, &out, &first));
     let ckpts = out.join("checkpoints");
-    let size = bytes_under(&ckpts.join("000010"));
+    let size = act_data::tmpfs::bytes_under(&ckpts.join("000010"));
     let filler = fs.fill(size / 2).unwrap();
     let o = act_train(&["--resume", out.to_str().unwrap(), "--quiet"]);
     let err = String::from_utf8_lossy(&o.stderr);

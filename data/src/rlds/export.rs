@@ -225,11 +225,7 @@ pub fn export(dataset: &Path, out: &Path, cfg: &ExportConfig) -> Result<ExportRe
     ]));
 
     // The shards, under a temporary directory beside `out`.
-    let parent = out
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).map_err(|e| DataError::io(parent, e))?;
+    let parent = crate::error::create_parent(out)?;
     let tmp = tempfile::Builder::new()
         .prefix(".act-rlds-")
         .tempdir_in(parent)

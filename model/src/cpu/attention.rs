@@ -471,18 +471,10 @@ impl<B: Backend + TrainAttention, C: CheckpointStrategy> TrainAttention for Auto
 mod tests {
     use super::*;
     use crate::cpu::dropout::keep_mask;
+    use crate::testing::{max_err, vals};
     use burn::backend::Dispatch;
     use burn::tensor::TensorData;
     use burn::tensor::activation::softmax;
-
-    fn vals<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.into_data().try_into_vec::<f32>().unwrap()
-    }
-
-    fn max_err(a: &[f32], b: &[f32]) -> f32 {
-        assert_eq!(a.len(), b.len());
-        a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()))
-    }
 
     /// The context and `dq`, `dk`, `dv` against burn's ops in `MultiHeadAttention`'s order
     /// (heads split, scores scaled, padded keys filled, softmax, dropout by the same mask,

@@ -388,11 +388,8 @@ impl<B: Backend + TrainDropout, C: CheckpointStrategy> TrainDropout for Autodiff
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::vals;
     use burn::nn::DropoutConfig;
-
-    fn vals<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.into_data().try_into_vec::<f32>().unwrap()
-    }
 
     #[test]
     fn mask_keeps_one_minus_p_scaled() {

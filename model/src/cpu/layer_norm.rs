@@ -238,18 +238,10 @@ impl<B: Backend + TrainLayerNorm, C: CheckpointStrategy> TrainLayerNorm for Auto
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::{max_err, vals};
     use burn::module::Param;
     use burn::nn::LayerNormConfig;
     use burn::tensor::TensorData;
-
-    fn vals<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.into_data().try_into_vec::<f32>().unwrap()
-    }
-
-    fn max_err(a: &[f32], b: &[f32]) -> f32 {
-        assert_eq!(a.len(), b.len());
-        a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()))
-    }
 
     /// Output and the three gradients against burn's LayerNorm on the autodiff device, at a row
     /// count that leaves a partial block, with a non-trivial gamma and beta.

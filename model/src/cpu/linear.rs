@@ -324,18 +324,10 @@ impl<B: Backend + TrainLinear, C: CheckpointStrategy> TrainLinear for Autodiff<B
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::{max_err, vals};
     use burn::module::Param;
     use burn::nn::LinearConfig;
     use burn::tensor::TensorData;
-
-    fn vals<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.into_data().try_into_vec::<f32>().unwrap()
-    }
-
-    fn max_err(a: &[f32], b: &[f32]) -> f32 {
-        assert_eq!(a.len(), b.len());
-        a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()))
-    }
 
     /// Output and the three gradients against burn's Linear (and ReLU) on the autodiff device,
     /// on shapes above and below the parallel threshold, with more columns than one block of the
