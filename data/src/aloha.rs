@@ -230,7 +230,7 @@ pub fn write_episode(path: &Path, out: &mut impl std::io::Write) -> Result<()> {
 
 /// [`read_episode`] in a child process (`exe read-hdf5 path`): a crash there is an error here.
 fn read_isolated(exe: &Path, path: &Path) -> Result<RawEpisode> {
-    use std::io::{BufRead, BufReader, Read};
+    use std::io::{BufReader, Read};
     use std::process::{Command, Stdio};
     let mut child = Command::new(exe)
         .arg("read-hdf5")
@@ -271,56 +271,58 @@ fn read_isolated(exe: &Path, path: &Path) -> Result<RawEpisode> {
             .unwrap_or(stderr.trim());
         return Err(DataError::Invalid(msg.to_string()));
     }
-    return streamed.map_err(|e| h5err(path, "/", format!("{} read-hdf5: {e}", exe.display())));
+    streamed.map_err(|e| h5err(path, "/", format!("{} read-hdf5: {e}", exe.display())))
+}
 
-    fn read_streamed(r: &mut impl BufRead) -> std::result::Result<RawEpisode, String> {
-        let mut line = String::new();
-        r.take(1 << 20)
-            .read_line(&mut line)
+/// An episode as [`write_episode`] streams it.
+fn read_streamed(r: &mut impl std::io::BufRead) -> std::result::Result<RawEpisode, String> {
+    use std::io::{BufRead, Read};
+    let mut line = String::new();
+    r.take(1 << 20)
+        .read_line(&mut line)
+        .map_err(|e| e.to_string())?;
+    let h: Streamed = serde_json::from_str(&line).map_err(|e| e.to_string())?;
+    let mut ep = RawEpisode {
+        qpos: (0, Vec::new()),
+        qvel: None,
+        action: (0, Vec::new()),
+        images: BTreeMap::new(),
+        len: h.len,
+        control_freq: h.control_freq,
+        sim: h.sim,
+    };
+    for (name, shape) in h.arrays {
+        let elem = if name.starts_with("image:") { 1 } else { 4 };
+        let n = shape
+            .iter()
+            .try_fold(elem, |n: usize, &d| n.checked_mul(d))
+            .ok_or("an array's size overflows")?;
+        let mut bytes = Vec::new();
+        r.take(n as u64)
+            .read_to_end(&mut bytes)
             .map_err(|e| e.to_string())?;
-        let h: Streamed = serde_json::from_str(&line).map_err(|e| e.to_string())?;
-        let mut ep = RawEpisode {
-            qpos: (0, Vec::new()),
-            qvel: None,
-            action: (0, Vec::new()),
-            images: BTreeMap::new(),
-            len: h.len,
-            control_freq: h.control_freq,
-            sim: h.sim,
+        if bytes.len() != n {
+            return Err(format!("`{name}` ended after {} of {n} bytes", bytes.len()));
+        }
+        let floats = || {
+            bytes
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect::<Vec<f32>>()
         };
-        for (name, shape) in h.arrays {
-            let elem = if name.starts_with("image:") { 1 } else { 4 };
-            let n = shape
-                .iter()
-                .try_fold(elem, |n: usize, &d| n.checked_mul(d))
-                .ok_or("an array's size overflows")?;
-            let mut bytes = Vec::new();
-            r.take(n as u64)
-                .read_to_end(&mut bytes)
-                .map_err(|e| e.to_string())?;
-            if bytes.len() != n {
-                return Err(format!("`{name}` ended after {} of {n} bytes", bytes.len()));
-            }
-            let floats = || {
-                bytes
-                    .chunks_exact(4)
-                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                    .collect::<Vec<f32>>()
-            };
-            let cols = shape.get(1).copied().unwrap_or(0);
-            match name.as_str() {
-                "qpos" => ep.qpos = (cols, floats()),
-                "qvel" => ep.qvel = Some((cols, floats())),
-                "action" => ep.action = (cols, floats()),
-                _ => {
-                    let cam = name.trim_start_matches("image:").to_string();
-                    let (h, w) = (cols, shape.get(2).copied().unwrap_or(0));
-                    ep.images.insert(cam, (h, w, bytes));
-                }
+        let cols = shape.get(1).copied().unwrap_or(0);
+        match name.as_str() {
+            "qpos" => ep.qpos = (cols, floats()),
+            "qvel" => ep.qvel = Some((cols, floats())),
+            "action" => ep.action = (cols, floats()),
+            _ => {
+                let cam = name.trim_start_matches("image:").to_string();
+                let (h, w) = (cols, shape.get(2).copied().unwrap_or(0));
+                ep.images.insert(cam, (h, w, bytes));
             }
         }
-        Ok(ep)
     }
+    Ok(ep)
 }
 
 fn read_episode(path: &Path) -> Result<RawEpisode> {

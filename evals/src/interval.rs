@@ -2,8 +2,6 @@
 //! ACT guide's "results are inconsistent between evaluation runs" is most often this: 20 episodes
 //! at 50% are anywhere from 30% to 70% at 95% confidence.
 
-use serde::Serialize;
-
 /// z for a two-sided 95% interval.
 const Z95: f64 = 1.959_963_984_540_054;
 
@@ -23,7 +21,7 @@ pub fn wilson_ci95(successes: usize, n: usize) -> [f64; 2] {
 
 /// Action changes where a new chunk began against the others: the guide's "execution is jerky
 /// at chunk boundaries".
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default)]
 pub struct BoundaryJumps {
     boundary: (f64, usize),
     inside: (f64, usize),

@@ -311,16 +311,25 @@ fn std_per_dim(rows: &[&[f32]], dim: usize) -> Vec<f64> {
         .collect()
 }
 
-/// Mean absolute difference of two chunks in the policy's normalized action units.
-fn chunk_distance(policy: &Policy, a: &[f32], b: &[f32]) -> f64 {
-    let (mut x, mut y) = (a.to_vec(), b.to_vec());
-    policy.normalize_action(&mut x);
-    policy.normalize_action(&mut y);
-    x.iter()
-        .zip(&y)
+/// Chunks in the policy's normalized action units, where their distances are compared.
+fn normalized(policy: &Policy, chunks: &[Vec<f32>]) -> Vec<Vec<f32>> {
+    chunks
+        .iter()
+        .map(|c| {
+            let mut c = c.clone();
+            policy.normalize_action(&mut c);
+            c
+        })
+        .collect()
+}
+
+/// Mean absolute difference of two chunks.
+fn chunk_distance(a: &[f32], b: &[f32]) -> f64 {
+    a.iter()
+        .zip(b)
         .map(|(p, q)| (p - q).abs() as f64)
         .sum::<f64>()
-        / x.len().max(1) as f64
+        / a.len().max(1) as f64
 }
 
 /// The checks on a checkpoint (act-rs's or LeRobot's) and a dataset.
@@ -413,8 +422,9 @@ pub fn examine(ckpt: &Path, dataset: &Path, n_frames: usize) -> Result<Report, T
     // A fixed derangement: each frame takes the input of the frame half the set away.
     let n = frames.frames.len();
     let from: Vec<usize> = (0..n).map(|i| (i + n / 2) % n).collect();
+    let units = normalized(&policy, &chunks);
     let baseline: f64 = (0..n)
-        .map(|i| chunk_distance(&policy, &chunks[i], &chunks[from[i]]))
+        .map(|i| chunk_distance(&units[i], &units[from[i]]))
         .sum::<f64>()
         / n as f64;
     for key in frames.shapes.keys() {
@@ -428,9 +438,9 @@ pub fn examine(ckpt: &Path, dataset: &Path, n_frames: usize) -> Result<Report, T
             ));
             continue;
         }
-        let swapped = frames.predict(&policy, Some((key, &from)))?;
+        let swapped = normalized(&policy, &frames.predict(&policy, Some((key, &from)))?);
         let change = (0..n)
-            .map(|i| chunk_distance(&policy, &chunks[i], &swapped[i]))
+            .map(|i| chunk_distance(&units[i], &swapped[i]))
             .sum::<f64>()
             / n as f64;
         let r = change / baseline;
