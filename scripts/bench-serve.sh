@@ -9,7 +9,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 secs=${BENCH_SECONDS:-30}; threads=${BENCH_THREADS:-2}
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/act-rs/target}"
-cargo build -q -p act-infer --bin act-infer
+bash scripts/build.sh -q
 bash infer/setup-client.sh >/dev/null
 bin="$CARGO_TARGET_DIR/debug/act-infer"
 py=infer/.client-venv/bin/python

@@ -12,7 +12,7 @@ preset=${1:-aloha96x128}; threads=${2:-2}; steps=${3:-10}; batch=${4:-8}
 py=${LEROBOT_PY:-$HOME/.cache/act-rs/lerobot-venv/bin/python}
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/act-rs/target}"
 source scripts/isa-env.sh
-cargo build -q -p act-train --bin act-train
+bash scripts/build.sh -q
 for round in $(seq "${ROUNDS:-1}"); do
 rs=$("$CARGO_TARGET_DIR/debug/act-train" bench --preset "$preset" --threads "$threads" --steps "$steps" --batch-size "$batch" --json 2>/dev/null)
 base='{}'

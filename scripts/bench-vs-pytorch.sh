@@ -11,7 +11,7 @@ preset=${1:-state-only}; threads=${2:-2}; iters=${3:-20}
 py=${LEROBOT_PY:-$HOME/.cache/act-rs/lerobot-venv/bin/python}
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/act-rs/target}"
 source scripts/isa-env.sh
-cargo build -q -p act-infer --bin act-infer
+bash scripts/build.sh -q
 for round in $(seq "${ROUNDS:-1}"); do
 rs=$("$CARGO_TARGET_DIR/debug/act-infer" bench --preset "$preset" --threads "$threads" --iters "$iters" --json 2>/dev/null)
 pt=$(env ${pt_env[@]+"${pt_env[@]}"} HF_HUB_OFFLINE=1 "$py" tests/interop/bench_lerobot_policy.py --preset "$preset" --threads "$threads" --iters "$iters" 2>/dev/null | tail -1)

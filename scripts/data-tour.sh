@@ -6,7 +6,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-system.sh
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/act-rs/target}"
-cargo build -p act-data --bin act-data
+bash scripts/build.sh
 bin="$CARGO_TARGET_DIR/debug/act-data"
 out=out/data-tour
 mkdir -p "$out"

@@ -12,15 +12,18 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 start=$(date +%s)
-bash scripts/setup-system.sh
-bash evals/setup-sim.sh
-export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/act-rs/target}"
-# The dev profile: optimized (see Cargo.toml) and shared with the tests, so burn builds once.
-cargo build -p act-data -p act-train -p act-eval
-bin="$CARGO_TARGET_DIR/debug"
 out=out/main-job
-ds=$out/transfer_cube
 mkdir -p "$out"
+bash scripts/setup-system.sh
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/act-rs/target}"
+# The simulator installs while cargo compiles (the build needs only setup-system's libhdf5).
+bash evals/setup-sim.sh > "$out/setup-sim.log" 2>&1 &
+sim_setup=$!
+bash scripts/build.sh
+wait "$sim_setup" || { cat "$out/setup-sim.log" >&2; exit 1; }
+cat "$out/setup-sim.log"
+bin="$CARGO_TARGET_DIR/debug"
+ds=$out/transfer_cube
 stamp() { echo "[main-job $(( $(date +%s) - start )) s] $*"; }
 
 # 1. Demonstrations (kept when a previous run finished them).

@@ -70,7 +70,7 @@ else
     bash scripts/setup-system.sh
     bash evals/setup-sim.sh
     export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/act-rs/target}"
-    cargo build -p act-data -p act-train -p act-eval
+    bash scripts/build.sh
     bin="$CARGO_TARGET_DIR/debug"
 fi
 ds=$out/demos

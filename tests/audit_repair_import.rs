@@ -2,7 +2,7 @@
 //! HDF5 import against the arrays h5py wrote, the ROS bag import (`import/rosbag.rs`) and the
 //! dataset card.
 
-mod common;
+use crate::common;
 #[path = "import/rosbag.rs"]
 mod rosbag;
 

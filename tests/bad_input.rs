@@ -1,6 +1,6 @@
 //! Damaged datasets give errors that name the file and the field, never a panic or a silent pass.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::sync::Arc;

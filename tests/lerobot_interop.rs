@@ -2,7 +2,7 @@
 //! `LeRobotDataset` (tests/interop/make_fixtures.py), and so were the expected samples. Every frame
 //! act-data builds must equal what `dataset[i]` returned there.
 
-mod common;
+use crate::common;
 
 use act_data::LeRobotDataset;
 use act_data::chunk::ChunkConfig;

@@ -7,7 +7,7 @@
 //! averaged over episodes, which is not a global quantile, so the two differ and only their keys and
 //! ordering are checked.
 
-mod common;
+use crate::common;
 
 use act_data::stats::{DatasetStats, FeatureStats};
 use act_data::{Dtype, LeRobotDataset};

@@ -2,7 +2,7 @@
 //! reads back with the same values; the cache returns the decoded frames and is rebuilt only when a
 //! source changes; batches come in the same seeded order for any number of workers.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeMap;
 use std::path::Path;

@@ -4,6 +4,7 @@
 use std::path::Path;
 use std::sync::Once;
 
+use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 
@@ -22,23 +23,43 @@ pub fn register_font() {
     });
 }
 
-/// Draws the PNG `out` through `draw`, which gets the file to draw into: a temporary one beside
-/// `out`, renamed to it once drawn. plotters writes its image in place, so on a full disk it
-/// would leave a half-written PNG; here it leaves the old one, or none.
+/// An image in memory for plotters to draw on, written out as a PNG by [`draw_png`].
+#[derive(Default)]
+pub struct Png {
+    rgb: Vec<u8>,
+    size: (u32, u32),
+}
+
+impl Png {
+    /// A `(width, height)` drawing area over this image's pixels (what any earlier area drew is
+    /// discarded).
+    pub fn area(&mut self, size: (u32, u32)) -> DrawingArea<BitMapBackend<'_>, Shift> {
+        self.size = size;
+        self.rgb = vec![255; size.0 as usize * size.1 as usize * 3];
+        BitMapBackend::with_buffer(&mut self.rgb, size).into_drawing_area()
+    }
+}
+
+/// Draws the PNG `out` through `draw`, in memory, then writes it beside `out` and renames it
+/// into place: on a full disk the old file stays, or none, never a half-written one. The PNG is
+/// encoded by the `image` crate the rest of act-rs uses (not plotters' own encoder, which would
+/// build a second, older `image`).
 pub fn draw_png<E: From<DataError>>(
     out: &Path,
-    draw: impl FnOnce(&Path) -> std::result::Result<(), E>,
+    draw: impl FnOnce(&mut Png) -> std::result::Result<(), E>,
 ) -> std::result::Result<(), E> {
-    let dir = crate::error::create_parent(out)?;
-    let file = tempfile::Builder::new()
-        .prefix(".")
-        .suffix(".png")
-        .tempfile_in(dir)
-        .map_err(|e| DataError::io(dir, e))?;
-    crate::error::readable(file.as_file());
-    let tmp = file.into_temp_path();
-    draw(&tmp)?;
-    tmp.persist(out).map_err(|e| DataError::io(out, e.error))?;
+    use image::ImageEncoder;
+    let mut png = Png::default();
+    draw(&mut png)?;
+    let (width, height) = png.size;
+    if png.rgb.is_empty() {
+        return Err(plot_err(out, "nothing was drawn").into());
+    }
+    let mut bytes = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut bytes)
+        .write_image(&png.rgb, width, height, image::ExtendedColorType::Rgb8)
+        .map_err(|e| plot_err(out, e))?;
+    crate::error::write_atomic(out, &bytes)?;
     Ok(())
 }
 
@@ -71,19 +92,19 @@ pub fn plot_chunks(
     key: &str,
     out: &Path,
 ) -> Result<()> {
-    draw_png(out, |file| {
-        draw_chunks(ds, frames, [episode, chunks, chunk_size], key, out, file)
+    draw_png(out, |png| {
+        draw_chunks(ds, frames, [episode, chunks, chunk_size], key, out, png)
     })
 }
 
-/// [`plot_chunks`] into `file` (`out` names the plot in errors).
+/// [`plot_chunks`] onto `png` (`out` names the plot in errors).
 fn draw_chunks(
     ds: &LeRobotDataset,
     frames: &dyn FrameSource,
     [episode, chunks, chunk_size]: [usize; 3],
     key: &str,
     out: &Path,
-    file: &Path,
+    png: &mut Png,
 ) -> Result<()> {
     register_font();
     let ep = ds.episodes.get(episode).ok_or_else(|| {
@@ -102,7 +123,7 @@ fn draw_chunks(
     let thumb_h = if cams.is_empty() { 0 } else { 160u32 };
     let width = 1400u32;
     let height = 60 + thumb_h * cams.len() as u32 + panel_h * nrows as u32;
-    let root = BitMapBackend::new(file, (width, height)).into_drawing_area();
+    let root = png.area((width, height));
     root.fill(&WHITE).map_err(|e| plot_err(out, e))?;
     let (title, rest) = root.split_vertically(50);
     title

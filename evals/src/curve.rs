@@ -89,16 +89,16 @@ pub fn plot_curve(
     title: &str,
     out: &Path,
 ) -> Result<(), EvalError> {
-    act_data::plot::draw_png(out, |file| draw_curve(points, task, title, out, file))
+    act_data::plot::draw_png(out, |png| draw_curve(points, task, title, out, png))
 }
 
-/// [`plot_curve`] into `file` (`out` names the plot in errors).
+/// [`plot_curve`] onto `png` (`out` names the plot in errors).
 fn draw_curve(
     points: &[CurvePoint],
     task: Task,
     title: &str,
     out: &Path,
-    file: &Path,
+    png: &mut act_data::plot::Png,
 ) -> Result<(), EvalError> {
     act_data::plot::register_font();
     let err = |e: &dyn std::fmt::Display| {
@@ -109,7 +109,7 @@ fn draw_curve(
         .map(|p| p.train_minutes)
         .fold(1.0_f64, f64::max)
         * 1.05;
-    let root = BitMapBackend::new(file, (900, 520)).into_drawing_area();
+    let root = png.area((900, 520));
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let mut c = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 20))

@@ -331,15 +331,19 @@ impl Fnv {
 
 /// Stage rates as bars, and each episode's maximum reward.
 pub fn plot_summary(r: &RolloutReport, out: &Path) -> Result<(), EvalError> {
-    act_data::plot::draw_png(out, |file| draw_summary(r, out, file))
+    act_data::plot::draw_png(out, |png| draw_summary(r, out, png))
 }
 
-/// [`plot_summary`] into `file` (`out` names the plot in errors).
-fn draw_summary(r: &RolloutReport, out: &Path, file: &Path) -> Result<(), EvalError> {
+/// [`plot_summary`] onto `png` (`out` names the plot in errors).
+fn draw_summary(
+    r: &RolloutReport,
+    out: &Path,
+    png: &mut act_data::plot::Png,
+) -> Result<(), EvalError> {
     act_data::plot::register_font();
     let err =
         |e: &dyn std::fmt::Display| EvalError::Invalid(format!("{}: plot: {e}", out.display()));
-    let root = BitMapBackend::new(file, (1000, 420)).into_drawing_area();
+    let root = png.area((1000, 420));
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let mode = &r.execution;
     // The headline spans the figure: in the left panel's caption it was cut at both ends.

@@ -154,7 +154,7 @@ pub fn run(
         adapter: (device == "wgpu")
             .then(act_model::runtime::default_wgpu_adapter)
             .flatten(),
-        fusion: (device == "wgpu").then_some(act_model::runtime::FUSION),
+        fusion: (device == "wgpu").then(act_model::runtime::fusion),
         device,
         threads,
         iters,

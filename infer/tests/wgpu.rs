@@ -1,6 +1,7 @@
 //! The wgpu backend (Mesa's software Vulkan where there is no GPU) against the CPU backend:
 //! a LeRobot checkpoint's rollout, and a two-camera network's actions, within 1e-3.
-//! Runs with `cargo test -p act-infer --features wgpu`.
+//! Runs with `cargo test -p act-infer --features wgpu --test integration wgpu::` (fusion on), and
+//! with `BURN_FUSION_MAX_EXPLORATIONS=0` set, fusion off.
 #![cfg(feature = "wgpu-backend")]
 
 use std::collections::BTreeMap;

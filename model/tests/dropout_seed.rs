@@ -1,6 +1,6 @@
-//! The dropout mask follows the backend's seed. Alone in its own test binary: the backend's
+//! The dropout mask follows the backend's seed. Alone in its own process: the backend's
 //! generator is process-wide, and a test drawing from it in parallel (any random init) would
-//! land between `seed` and the draw.
+//! land between `seed` and the draw. The test runs this test binary again with only itself.
 
 use act_model::cpu::dropout::dropout;
 use burn::nn::DropoutConfig;
@@ -10,8 +10,27 @@ fn vals<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().try_into_vec::<f32>().unwrap()
 }
 
+/// Set in the child process that runs the test alone.
+const ALONE: &str = "ACT_RS_TEST_ALONE";
+
 #[test]
 fn dropout_follows_the_seed_and_passes_the_mask_back() {
+    if std::env::var_os(ALONE).is_none() {
+        let name = "dropout_seed::dropout_follows_the_seed_and_passes_the_mask_back";
+        let out = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", name, "--test-threads=1", "--nocapture"])
+            .env(ALONE, "1")
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success() && stdout.contains("1 passed"),
+            "alone: {}\n{stdout}{}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr)
+        );
+        return;
+    }
     let device = Device::flex().autodiff();
     let d = DropoutConfig::new(0.25).init();
     let x = Tensor::<2>::ones([64, 300], &device).require_grad();

@@ -217,7 +217,7 @@ fn run_on_worker(spec: &BenchSpec, device: &Device) -> Result<TrainBench, TrainE
         adapter: (!on_cpu)
             .then(act_model::runtime::default_wgpu_adapter)
             .flatten(),
-        fusion: (!on_cpu).then_some(act_model::runtime::FUSION),
+        fusion: (!on_cpu).then(act_model::runtime::fusion),
     })
 }
 

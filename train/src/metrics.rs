@@ -99,11 +99,16 @@ pub fn read(path: &Path) -> Result<Vec<Record>, TrainError> {
 
 /// The training and validation loss (and L1) against the step, log-scaled, as a PNG.
 pub fn plot_loss(records: &[Record], out: &Path, title: &str) -> Result<(), TrainError> {
-    act_data::plot::draw_png(out, |file| draw_loss(records, out, file, title))
+    act_data::plot::draw_png(out, |png| draw_loss(records, out, png, title))
 }
 
-/// [`plot_loss`] into `file` (`out` names the plot in errors).
-fn draw_loss(records: &[Record], out: &Path, file: &Path, title: &str) -> Result<(), TrainError> {
+/// [`plot_loss`] onto `png` (`out` names the plot in errors).
+fn draw_loss(
+    records: &[Record],
+    out: &Path,
+    png: &mut act_data::plot::Png,
+    title: &str,
+) -> Result<(), TrainError> {
     act_data::plot::register_font();
     let err =
         |e: &dyn std::fmt::Display| TrainError::Invalid(format!("{}: plot: {e}", out.display()));
@@ -136,7 +141,7 @@ fn draw_loss(records: &[Record], out: &Path, file: &Path, title: &str) -> Result
     let x_max = all.iter().map(|p| p.0).fold(1.0, f64::max);
     let y_min = all.iter().map(|p| p.1).fold(f64::INFINITY, f64::min);
     let y_max = all.iter().map(|p| p.1).fold(0.0, f64::max);
-    let root = BitMapBackend::new(file, (900, 540)).into_drawing_area();
+    let root = png.area((900, 540));
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 20))

@@ -2,8 +2,8 @@
 //! through act-train, from one config and seed: the same losses and first-step gradients, a
 //! checkpoint that predicts the same on the other device, and an exact resume on wgpu.
 //!
-//!     cargo test -p act-train --features wgpu --test wgpu          # fusion on
-//!     cargo test -p act-train --features wgpu-backend --test wgpu  # fusion off
+//!     cargo test -p act-train --features wgpu --test integration wgpu::    # fusion on
+//!     BURN_FUSION_MAX_EXPLORATIONS=0 cargo test ... (the same)            # fusion off
 #![cfg(feature = "wgpu-backend")]
 
 use std::path::{Path, PathBuf};

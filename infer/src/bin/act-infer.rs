@@ -236,7 +236,7 @@ fn main() -> Result<()> {
                         .as_ref()
                         .is_some_and(|d| d.name == a.name && d.backend == a.backend)
                 );
-                v["fusion"] = serde_json::json!(act_model::runtime::FUSION);
+                v["fusion"] = serde_json::json!(act_model::runtime::fusion());
                 println!("{v}");
             }
         }

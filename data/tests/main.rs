@@ -1,0 +1,6 @@
+//! act-data's integration tests, one binary: each file beside this one is a module, so burn
+//! and arrow are linked once, not once per file.
+
+mod cli;
+mod rlds;
+mod validate;
