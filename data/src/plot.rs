@@ -16,8 +16,9 @@ use crate::validate::dim_names;
 static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
 static REGISTER: Once = Once::new();
 
-/// Registers the bundled DejaVu Sans as plotters' "sans-serif", so plots need no system fonts.
-pub fn register_font() {
+/// Registers the bundled DejaVu Sans as plotters' "sans-serif", so plots need no system fonts
+/// ([`draw_png`] does it before drawing).
+fn register_font() {
     REGISTER.call_once(|| {
         let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
     });
@@ -49,6 +50,7 @@ pub fn draw_png<E: From<DataError>>(
     draw: impl FnOnce(&mut Png) -> std::result::Result<(), E>,
 ) -> std::result::Result<(), E> {
     use image::ImageEncoder;
+    register_font();
     let mut png = Png::default();
     draw(&mut png)?;
     let (width, height) = png.size;
@@ -106,7 +108,6 @@ fn draw_chunks(
     out: &Path,
     png: &mut Png,
 ) -> Result<()> {
-    register_font();
     let ep = ds.episodes.get(episode).ok_or_else(|| {
         DataError::Invalid(format!(
             "episode {episode} does not exist ({} episodes)",

@@ -100,7 +100,6 @@ fn draw_curve(
     out: &Path,
     png: &mut act_data::plot::Png,
 ) -> Result<(), EvalError> {
-    act_data::plot::register_font();
     let err = |e: &dyn std::fmt::Display| {
         EvalError::Invalid(format!("{}: curve plot: {e}", out.display()))
     };

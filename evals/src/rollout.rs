@@ -340,7 +340,6 @@ fn draw_summary(
     out: &Path,
     png: &mut act_data::plot::Png,
 ) -> Result<(), EvalError> {
-    act_data::plot::register_font();
     let err =
         |e: &dyn std::fmt::Display| EvalError::Invalid(format!("{}: plot: {e}", out.display()));
     let root = png.area((1000, 420));

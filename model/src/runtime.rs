@@ -100,13 +100,10 @@ pub fn default_wgpu_adapter() -> Option<Adapter> {
         .cloned()
 }
 
-/// The environment variable that turns kernel fusion off at run time in a build with fusion
-/// (burn's own setting: after this many fusion searches, ops run unfused; at 0, every op is its
-/// own kernel, as in a build without `fusion`).
-pub const FUSION_OFF_ENV: &str = "BURN_FUSION_MAX_EXPLORATIONS";
-
-/// Whether the wgpu backend fuses kernels: built with `fusion`, and not turned off by burn's
-/// configuration ([`FUSION_OFF_ENV`]` = 0`, or `max_explorations = 0` in a `burn.toml`).
+/// Whether the wgpu backend fuses kernels: built with `fusion`, and not turned off at run time by
+/// burn's configuration. `BURN_FUSION_MAX_EXPLORATIONS=0` (or `max_explorations = 0` in a
+/// `burn.toml`) caps burn's fusion search at none, so every op runs as its own kernel, as in a
+/// build without `fusion`.
 pub fn fusion() -> bool {
     cfg!(feature = "fusion")
         && burn::runtime_config().fusion().beam_search.max_explorations != Some(0)

@@ -109,7 +109,6 @@ fn draw_loss(
     png: &mut act_data::plot::Png,
     title: &str,
 ) -> Result<(), TrainError> {
-    act_data::plot::register_font();
     let err =
         |e: &dyn std::fmt::Display| TrainError::Invalid(format!("{}: plot: {e}", out.display()));
     let series = |split: &str, f: fn(&Record) -> f64| -> Vec<(f64, f64)> {
