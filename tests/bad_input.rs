@@ -7,10 +7,9 @@ use std::sync::Arc;
 
 use act_data::LeRobotDataset;
 use act_data::table::{read_parquet, write_parquet};
-use arrow::array::{
-    Array, ArrayRef, AsArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch,
-};
-use arrow::datatypes::{Float32Type, Int64Type};
+use arrow_array::cast::AsArray;
+use arrow_array::types::{Float32Type, Int64Type};
+use arrow_array::{Array, ArrayRef, FixedSizeListArray, Float32Array, Int64Array, RecordBatch};
 use common::copy_fixture;
 
 fn open_err(dir: &Path) -> String {
@@ -88,7 +87,7 @@ fn nan_action_names_file_field_and_row() {
         let mut v: Vec<f32> = l.values().as_primitive::<Float32Type>().values().to_vec();
         v[3 * 14 + 2] = f32::NAN;
         let field = match l.data_type() {
-            arrow::datatypes::DataType::FixedSizeList(f, _) => f.clone(),
+            arrow_schema::DataType::FixedSizeList(f, _) => f.clone(),
             _ => unreachable!(),
         };
         Arc::new(FixedSizeListArray::new(

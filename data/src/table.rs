@@ -4,11 +4,13 @@
 use std::fs::File;
 use std::path::Path;
 
-use arrow::array::{
-    Array, ArrayRef, AsArray, BinaryArray, BooleanArray, FixedSizeListArray, LargeBinaryArray,
-    RecordBatch, StructArray,
+use arrow_array::cast::AsArray;
+use arrow_array::types::{Float32Type, Float64Type, Int32Type, Int64Type};
+use arrow_array::{
+    Array, ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, LargeBinaryArray, RecordBatch,
+    StructArray,
 };
-use arrow::datatypes::{DataType, Float32Type, Float64Type, Int32Type, Int64Type};
+use arrow_schema::DataType;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
 use crate::error::{DataError, Result};
@@ -38,7 +40,7 @@ fn read_parquet_unguarded(path: &Path) -> Result<RecordBatch> {
     for b in reader {
         batches.push(b.map_err(|e| DataError::parquet(path, e))?);
     }
-    arrow::compute::concat_batches(&schema, &batches).map_err(|e| DataError::parquet(path, e))
+    arrow_select::concat::concat_batches(&schema, &batches).map_err(|e| DataError::parquet(path, e))
 }
 
 /// A parquet file's batch together with its path, so column lookups can say where they failed.
