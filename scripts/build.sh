@@ -6,9 +6,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/act-rs/target}"
-# Without incremental compilation unless asked for: act-rs's crates are at opt-level 3, where its
-# bookkeeping nearly doubled their cold build (docs/build.md), and the scripts build each change
-# once. A `cargo build` of your own keeps cargo's default.
-export CARGO_INCREMENTAL="${CARGO_INCREMENTAL:-0}"
 # ACT_RS_TIMINGS=1 writes cargo's build timings ($CARGO_TARGET_DIR/cargo-timings/, see docs/build.md).
 cargo build --workspace --bins ${ACT_RS_TIMINGS:+--timings} "$@"

@@ -7,8 +7,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup-system.sh
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/act-rs/target}"
-# As scripts/build.sh: no incremental compilation unless asked for.
-export CARGO_INCREMENTAL="${CARGO_INCREMENTAL:-0}"
 # The simulator and the client install while cargo compiles (the build needs only
 # setup-system's libhdf5).
 setup_log=$(mktemp)
