@@ -16,9 +16,11 @@ const ALONE: &str = "ACT_RS_TEST_ALONE";
 #[test]
 fn dropout_follows_the_seed_and_passes_the_mask_back() {
     if std::env::var_os(ALONE).is_none() {
-        let name = "dropout_seed::dropout_follows_the_seed_and_passes_the_mask_back";
+        // libtest names a test by its module path under the crate root.
+        let module = module_path!().split_once("::").map_or("", |(_, m)| m);
+        let name = format!("{module}::dropout_follows_the_seed_and_passes_the_mask_back");
         let out = std::process::Command::new(std::env::current_exe().unwrap())
-            .args(["--exact", name, "--test-threads=1", "--nocapture"])
+            .args(["--exact", &name, "--test-threads=1", "--nocapture"])
             .env(ALONE, "1")
             .output()
             .unwrap();
