@@ -261,49 +261,90 @@ unsafe fn store_partial(
     }
 }
 
+/// Floats past a packed buffer's slivers that the AVX2 packers may write (a tile's last step
+/// is stored 8 floats wide).
+const SLACK: usize = 8;
+
+/// Makes `buf` hold at least `len + SLACK` floats. The packers write every one of the first
+/// `len` (zeros past the operand's edge), so nothing is cleared.
+fn reserve(buf: &mut Vec<f32>, len: usize) {
+    if buf.len() < len + SLACK {
+        buf.resize(len + SLACK, 0.0);
+    }
+}
+
 /// `rhs[kc x nc]` into `NR`-column slivers, each `kc` rows of `NR` floats (zeros past `nc`).
+///
+/// # Safety
+/// The CPU runs AVX2 (sgemm runs only there); rows `0..kc` and columns `0..nc` are inside `rhs`.
 unsafe fn pack_b(buf: &mut Vec<f32>, rhs: Operand, kc: usize, nc: usize, nr: usize) {
     let slivers = nc.div_ceil(nr);
-    buf.clear();
-    buf.resize(slivers * kc * nr, 0.0);
-    let sliver = |(s, out): (usize, &mut [f32])| {
+    reserve(buf, slivers * kc * nr);
+    for s in 0..slivers {
         let (j0, w) = (s * nr, nr.min(nc - s * nr));
-        for (p, row) in out.chunks_exact_mut(nr).enumerate() {
-            if rhs.cs == 1 {
-                // SAFETY: row p, columns j0..j0+w are inside rhs.
-                let src = unsafe { std::slice::from_raw_parts(rhs.ptr.add(p * rhs.rs + j0), w) };
-                row[..w].copy_from_slice(src);
-            } else {
-                for (j, v) in row[..w].iter_mut().enumerate() {
-                    // SAFETY: as above.
-                    *v = unsafe { rhs.at(p, j0 + j) };
+        let out = buf[s * kc * nr..].as_mut_ptr();
+        // SAFETY: the sliver's kc x nr floats (and SLACK past them) are inside buf; its
+        // columns j0..j0+w inside rhs, as the caller promises.
+        unsafe {
+            match (rhs.cs, rhs.rs, w == nr && nr == 16) {
+                // Row-major, a whole sliver: each step's 16 floats are one run.
+                (1, _, true) => {
+                    for p in 0..kc {
+                        let src = rhs.ptr.add(p * rhs.rs + j0);
+                        std::ptr::copy_nonoverlapping(src, out.add(p * 16), 16);
+                    }
+                }
+                // Column-major (a transpose, e.g. `Wᵀ`): 8 x 8 transposes of 8 columns' runs.
+                #[cfg(target_arch = "x86_64")]
+                (_, 1, _) if nr == 16 => {
+                    x86::pack_transposed::<16>(out, rhs.ptr.add(j0 * rhs.cs), rhs.cs, w, kc)
+                }
+                _ => {
+                    for p in 0..kc {
+                        for j in 0..nr {
+                            let v = if j < w { rhs.at(p, j0 + j) } else { 0.0 };
+                            *out.add(p * nr + j) = v;
+                        }
+                    }
                 }
             }
         }
-    };
-    buf.chunks_mut(kc * nr).enumerate().for_each(sliver);
+    }
 }
 
 /// `lhs[mc x kc]` into `MR`-row slivers, each `kc` steps of `MR` floats (zeros past `mc`).
+///
+/// # Safety
+/// As [`pack_b`], for rows `0..mc` and columns `0..kc` of `lhs`.
 unsafe fn pack_a(buf: &mut Vec<f32>, lhs: Operand, mc: usize, kc: usize, mr: usize) {
     let slivers = mc.div_ceil(mr);
-    buf.clear();
-    buf.resize(slivers * kc * mr, 0.0);
+    reserve(buf, slivers * kc * mr);
     for s in 0..slivers {
         let (i0, h) = (s * mr, mr.min(mc - s * mr));
-        let out = &mut buf[s * kc * mr..][..kc * mr];
-        if lhs.rs == 1 {
-            // Column-major lhs (a transpose): each step's MR values are contiguous.
-            for (p, step) in out.chunks_exact_mut(mr).enumerate() {
-                // SAFETY: rows i0..i0+h of column p are inside lhs.
-                let src = unsafe { std::slice::from_raw_parts(lhs.ptr.add(p * lhs.cs + i0), h) };
-                step[..h].copy_from_slice(src);
-            }
-        } else {
-            for i in 0..h {
-                for p in 0..kc {
-                    // SAFETY: (i0 + i, p) is inside lhs.
-                    out[p * mr + i] = unsafe { lhs.at(i0 + i, p) };
+        let out = buf[s * kc * mr..].as_mut_ptr();
+        // SAFETY: as in pack_b.
+        unsafe {
+            match (lhs.cs, lhs.rs, h == mr && mr == 6) {
+                // Column-major (a transpose, e.g. `xᵀ`), a whole sliver: each step's 6 floats
+                // are one run.
+                (_, 1, true) => {
+                    for p in 0..kc {
+                        let src = lhs.ptr.add(p * lhs.cs + i0);
+                        std::ptr::copy_nonoverlapping(src, out.add(p * 6), 6);
+                    }
+                }
+                // Row-major: 8 x 8 transposes of the rows' runs (two rows of zeros).
+                #[cfg(target_arch = "x86_64")]
+                (1, _, _) if mr == 6 => {
+                    x86::pack_transposed::<6>(out, lhs.ptr.add(i0 * lhs.rs), lhs.rs, h, kc)
+                }
+                _ => {
+                    for p in 0..kc {
+                        for i in 0..mr {
+                            let v = if i < h { lhs.at(i0 + i, p) } else { 0.0 };
+                            *out.add(p * mr + i) = v;
+                        }
+                    }
                 }
             }
         }
@@ -313,6 +354,89 @@ unsafe fn pack_a(buf: &mut Vec<f32>, lhs: Operand, mc: usize, kc: usize, mr: usi
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use std::arch::x86_64::*;
+
+    /// A sliver of `W` floats a step from `lines` runs of `kc` floats (run `l` at
+    /// `src + l · stride`; `lines <= W`, the rest zeros): `out[p · W + l] = src[l · stride + p]`,
+    /// by 8 x 8 transposes in registers. With `W = 6` each step is stored 8 floats wide (the
+    /// next step's store overwrites the 2 extra, the last step's land in the buffer's slack).
+    ///
+    /// # Safety
+    /// The CPU runs AVX2; the runs are readable for `kc` floats; `out` is writable for `kc · W`
+    /// floats and 8 more.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn pack_transposed<const W: usize>(
+        out: *mut f32,
+        src: *const f32,
+        stride: usize,
+        lines: usize,
+        kc: usize,
+    ) {
+        // SAFETY (whole body): reads inside the runs, writes inside out, as promised.
+        unsafe {
+            for half in 0..W.div_ceil(8) {
+                let l0 = half * 8;
+                let mut p = 0;
+                while p + 8 <= kc {
+                    let r: [__m256; 8] = std::array::from_fn(|l| {
+                        if l0 + l < lines {
+                            _mm256_loadu_ps(src.add((l0 + l) * stride + p))
+                        } else {
+                            _mm256_setzero_ps()
+                        }
+                    });
+                    let c = transpose8(r);
+                    for (q, v) in c.iter().enumerate() {
+                        _mm256_storeu_ps(out.add((p + q) * W + l0), *v);
+                    }
+                    p += 8;
+                }
+                for p in p..kc {
+                    for l in l0..(l0 + 8).min(W) {
+                        *out.add(p * W + l) = if l < lines {
+                            *src.add(l * stride + p)
+                        } else {
+                            0.0
+                        };
+                    }
+                }
+            }
+        }
+    }
+
+    /// The columns of 8 rows of 8 floats.
+    #[inline(always)]
+    unsafe fn transpose8(r: [__m256; 8]) -> [__m256; 8] {
+        // SAFETY: register shuffles (the caller runs with AVX enabled).
+        unsafe {
+            // Pairs of rows interleaved, then quads, then the 128-bit halves swapped.
+            let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+            let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+            let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+            let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+            let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+            let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+            let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+            let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+            let s0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+            let s1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+            let s2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+            let s3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+            let s4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+            let s5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+            let s6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+            let s7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+            [
+                _mm256_permute2f128_ps::<0x20>(s0, s4),
+                _mm256_permute2f128_ps::<0x20>(s1, s5),
+                _mm256_permute2f128_ps::<0x20>(s2, s6),
+                _mm256_permute2f128_ps::<0x20>(s3, s7),
+                _mm256_permute2f128_ps::<0x31>(s0, s4),
+                _mm256_permute2f128_ps::<0x31>(s1, s5),
+                _mm256_permute2f128_ps::<0x31>(s2, s6),
+                _mm256_permute2f128_ps::<0x31>(s3, s7),
+            ]
+        }
+    }
 
     /// The AVX2 tile: 6 rows x 16 columns in 12 registers.
     #[target_feature(enable = "avx2,fma")]
