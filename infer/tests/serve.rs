@@ -476,9 +476,18 @@ fn load(
     obs: impl Fn(usize) -> Observation + Sync,
 ) -> (u64, u64) {
     let distinct = 10;
-    let expected: Vec<_> = (0..clients * distinct)
-        .map(|k| policy.predict_chunk(&obs(k)).unwrap())
-        .collect();
+    // On one thread, as the server runs (`--threads 1`): computed on two, the chunks differed
+    // from the server's by up to 1.4e-6 on an AVX2-only CPU (the products split across threads
+    // round differently there), more than the 1e-6 this test allows.
+    let one_thread = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let expected: Vec<_> = one_thread.install(|| {
+        (0..clients * distinct)
+            .map(|k| policy.predict_chunk(&obs(k)).unwrap())
+            .collect()
+    });
     let round = |requests: usize| {
         std::thread::scope(|scope| {
             let handles: Vec<_> = (0..clients)
