@@ -261,8 +261,8 @@ unsafe fn store_partial(
     }
 }
 
-/// Floats past a packed buffer's slivers that the AVX2 packers may write (a tile's last step
-/// is stored 8 floats wide).
+/// Floats past a packed buffer's slivers that the AVX2 packers may write (a 6-float sliver's
+/// last step is stored 8 floats wide).
 const SLACK: usize = 8;
 
 /// Makes `buf` hold at least `len + SLACK` floats. The packers write every one of the first
