@@ -477,8 +477,8 @@ fn load(
 ) -> (u64, u64) {
     let distinct = 10;
     // On one thread, as the server runs (`--threads 1`): computed on two, the chunks differed
-    // from the server's by up to 1.4e-6 on an AVX2-only CPU (the products split across threads
-    // round differently there), more than the 1e-6 this test allows.
+    // from the server's by up to 1.4e-6 on an AVX2-only CPU, more than the 1e-6 this test
+    // allows (our matrix products give the same bits on one thread or two: sgemm's tests).
     let one_thread = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
         .build()

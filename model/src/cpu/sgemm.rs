@@ -529,6 +529,59 @@ mod tests {
         }
     }
 
+    /// The same bits on one thread or two, whichever way the product is split: each output's
+    /// reduction runs in the same order on any thread.
+    #[test]
+    fn threads_do_not_change_the_bits() {
+        if super::super::isa::detected() < Isa::Avx2 {
+            return;
+        }
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        for [m, n, k] in [
+            [816, 512, 3200],
+            [512, 3200, 816],
+            [102, 102, 64],
+            [300, 40, 513],
+        ] {
+            let a: Vec<f32> = (0..m * k)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 64.0)
+                .collect();
+            let b: Vec<f32> = (0..k * n)
+                .map(|i| ((i * 53 % 89) as f32 - 44.0) / 32.0)
+                .collect();
+            let run = |threads: usize| {
+                let mut dst = vec![0f32; m * n];
+                let lhs = Operand {
+                    ptr: a.as_ptr(),
+                    cs: 1,
+                    rs: k,
+                };
+                let rhs = Operand {
+                    ptr: b.as_ptr(),
+                    cs: 1,
+                    rs: n,
+                };
+                // SAFETY: dst holds m x n floats; the operands are m x k and k x n row-major.
+                pool.install(|| unsafe {
+                    sgemm(
+                        Isa::Avx2,
+                        [m, n, k],
+                        (dst.as_mut_ptr(), n),
+                        false,
+                        lhs,
+                        rhs,
+                        threads,
+                    )
+                });
+                dst
+            };
+            assert!(run(1) == run(2), "{m}x{n}x{k}: one thread and two differ");
+        }
+    }
+
     fn check(isa: Isa, [m, n, k]: [usize; 3], ta: bool, tb: bool, read: bool, threads: usize) {
         let a: Vec<f32> = (0..m * k)
             .map(|i| ((i * 37 % 101) as f32 - 50.0) / 64.0)
