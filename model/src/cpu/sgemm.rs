@@ -546,12 +546,7 @@ mod tests {
             [102, 102, 64],
             [300, 40, 513],
         ] {
-            let a: Vec<f32> = (0..m * k)
-                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 64.0)
-                .collect();
-            let b: Vec<f32> = (0..k * n)
-                .map(|i| ((i * 53 % 89) as f32 - 44.0) / 32.0)
-                .collect();
+            let (a, b) = operands([m, n, k]);
             let run = |threads: usize| {
                 let mut dst = vec![0f32; m * n];
                 let lhs = Operand {
@@ -582,13 +577,19 @@ mod tests {
         }
     }
 
-    fn check(isa: Isa, [m, n, k]: [usize; 3], ta: bool, tb: bool, read: bool, threads: usize) {
-        let a: Vec<f32> = (0..m * k)
+    /// An `m x k` and a `k x n` operand of small exact values.
+    fn operands([m, n, k]: [usize; 3]) -> (Vec<f32>, Vec<f32>) {
+        let a = (0..m * k)
             .map(|i| ((i * 37 % 101) as f32 - 50.0) / 64.0)
             .collect();
-        let b: Vec<f32> = (0..k * n)
+        let b = (0..k * n)
             .map(|i| ((i * 53 % 89) as f32 - 44.0) / 32.0)
             .collect();
+        (a, b)
+    }
+
+    fn check(isa: Isa, [m, n, k]: [usize; 3], ta: bool, tb: bool, read: bool, threads: usize) {
+        let (a, b) = operands([m, n, k]);
         // Row-major, or column-major (its transpose stored row-major).
         let operand = |v: &[f32], rows: usize, cols: usize, transposed: bool| {
             let (cs, rs) = if transposed { (rows, 1) } else { (1, cols) };
