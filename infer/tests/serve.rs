@@ -478,7 +478,8 @@ fn load(
     let distinct = 10;
     // On one thread, as the server runs (`--threads 1`): computed on two, the chunks differed
     // from the server's by up to 1.4e-6 on an AVX2-only CPU, more than the 1e-6 this test
-    // allows (our matrix products give the same bits on one thread or two: sgemm's tests).
+    // allows; which op rounds differently there is not known (our AVX2 matrix kernel gives the
+    // same bits on one thread or two: sgemm's tests).
     let one_thread = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
         .build()

@@ -53,6 +53,15 @@ impl Operand {
         unsafe { *self.ptr.add(i * self.rs + j * self.cs) }
     }
 
+    /// The same elements as the transpose's: (row j, column i) is this one's (i, j).
+    fn transposed(&self) -> Operand {
+        Operand {
+            ptr: self.ptr,
+            cs: self.rs,
+            rs: self.cs,
+        }
+    }
+
     /// The operand from row `i`, column `j` on.
     fn offset(&self, i: usize, j: usize) -> Operand {
         Operand {
@@ -197,11 +206,11 @@ unsafe fn serial(
                     // A later block of the reduction adds to what the earlier ones wrote.
                     let add = read_dst || pc > 0;
                     // SAFETY: rows pc..pc+kc and columns jc..jc+nc are inside rhs.
-                    unsafe { pack_b(b, rhs.offset(pc, jc), kc, nc, t.nr) };
+                    unsafe { pack(b, rhs.offset(pc, jc), kc, nc, t.nr) };
                     for ic in (m0..m1).step_by(MC) {
                         let mc = MC.min(m1 - ic);
                         // SAFETY: rows ic..ic+mc and columns pc..pc+kc are inside lhs.
-                        unsafe { pack_a(a_buf, lhs.offset(ic, pc), mc, kc, t.mr) };
+                        unsafe { pack(a_buf, lhs.offset(ic, pc).transposed(), kc, mc, t.mr) };
                         for jr in 0..nc.div_ceil(t.nr) {
                             let nr = t.nr.min(nc - jr * t.nr);
                             let bs = b[jr * kc * t.nr..].as_ptr();
@@ -273,37 +282,42 @@ fn reserve(buf: &mut Vec<f32>, len: usize) {
     }
 }
 
-/// `rhs[kc x nc]` into `NR`-column slivers, each `kc` rows of `NR` floats (zeros past `nc`).
+/// `op[kc x n]` into `w`-column slivers, each `kc` steps of `w` floats (zeros past `n`): the
+/// right operand's `NR`-column slivers, and the left operand's `MR`-row ones from its
+/// transpose ([`Operand::transposed`]).
 ///
 /// # Safety
-/// The CPU runs AVX2 (sgemm runs only there); rows `0..kc` and columns `0..nc` are inside `rhs`.
-unsafe fn pack_b(buf: &mut Vec<f32>, rhs: Operand, kc: usize, nc: usize, nr: usize) {
-    let slivers = nc.div_ceil(nr);
-    reserve(buf, slivers * kc * nr);
+/// The CPU runs AVX2 (sgemm runs only there); rows `0..kc` and columns `0..n` are inside `op`.
+unsafe fn pack(buf: &mut Vec<f32>, op: Operand, kc: usize, n: usize, w: usize) {
+    let slivers = n.div_ceil(w);
+    reserve(buf, slivers * kc * w);
     for s in 0..slivers {
-        let (j0, w) = (s * nr, nr.min(nc - s * nr));
-        let out = buf[s * kc * nr..].as_mut_ptr();
-        // SAFETY: the sliver's kc x nr floats (and SLACK past them) are inside buf; its
-        // columns j0..j0+w inside rhs, as the caller promises.
+        let (j0, width) = (s * w, w.min(n - s * w));
+        let out = buf[s * kc * w..].as_mut_ptr();
+        let whole_runs = op.cs == 1 && width == w;
+        // SAFETY: the sliver's kc x w floats (and SLACK past them) are inside buf; its columns
+        // j0..j0+width inside op, as the caller promises.
         unsafe {
-            match (rhs.cs, rhs.rs, w == nr && nr == 16) {
-                // Row-major, a whole sliver: each step's 16 floats are one run.
-                (1, _, true) => {
-                    for p in 0..kc {
-                        let src = rhs.ptr.add(p * rhs.rs + j0);
-                        std::ptr::copy_nonoverlapping(src, out.add(p * 16), 16);
-                    }
-                }
-                // Column-major (a transpose, e.g. `Wᵀ`): 8 x 8 transposes of 8 columns' runs.
+            match (w, whole_runs, op.rs == 1) {
+                // Each step's floats are one run (a row-major right operand, the transpose of a
+                // column-major left one): copied at a fixed size.
+                (16, true, _) => copy_runs::<16>(out, op.ptr.add(j0), op.rs, kc),
+                (6, true, _) => copy_runs::<6>(out, op.ptr.add(j0), op.rs, kc),
+                // Each column is one run (`Wᵀ` on the right, a row-major left operand): 8 x 8
+                // transposes of the columns' runs.
                 #[cfg(target_arch = "x86_64")]
-                (_, 1, _) if nr == 16 => {
-                    x86::pack_transposed::<16>(out, rhs.ptr.add(j0 * rhs.cs), rhs.cs, w, kc)
+                (16, _, true) => {
+                    x86::pack_transposed::<16>(out, op.ptr.add(j0 * op.cs), op.cs, width, kc)
+                }
+                #[cfg(target_arch = "x86_64")]
+                (6, _, true) => {
+                    x86::pack_transposed::<6>(out, op.ptr.add(j0 * op.cs), op.cs, width, kc)
                 }
                 _ => {
                     for p in 0..kc {
-                        for j in 0..nr {
-                            let v = if j < w { rhs.at(p, j0 + j) } else { 0.0 };
-                            *out.add(p * nr + j) = v;
+                        for j in 0..w {
+                            let v = if j < width { op.at(p, j0 + j) } else { 0.0 };
+                            *out.add(p * w + j) = v;
                         }
                     }
                 }
@@ -312,42 +326,14 @@ unsafe fn pack_b(buf: &mut Vec<f32>, rhs: Operand, kc: usize, nc: usize, nr: usi
     }
 }
 
-/// `lhs[mc x kc]` into `MR`-row slivers, each `kc` steps of `MR` floats (zeros past `mc`).
+/// `kc` runs of `W` floats, `stride` apart from `src`, one after the other at `out`.
 ///
 /// # Safety
-/// As [`pack_b`], for rows `0..mc` and columns `0..kc` of `lhs`.
-unsafe fn pack_a(buf: &mut Vec<f32>, lhs: Operand, mc: usize, kc: usize, mr: usize) {
-    let slivers = mc.div_ceil(mr);
-    reserve(buf, slivers * kc * mr);
-    for s in 0..slivers {
-        let (i0, h) = (s * mr, mr.min(mc - s * mr));
-        let out = buf[s * kc * mr..].as_mut_ptr();
-        // SAFETY: as in pack_b.
-        unsafe {
-            match (lhs.cs, lhs.rs, h == mr && mr == 6) {
-                // Column-major (a transpose, e.g. `xᵀ`), a whole sliver: each step's 6 floats
-                // are one run.
-                (_, 1, true) => {
-                    for p in 0..kc {
-                        let src = lhs.ptr.add(p * lhs.cs + i0);
-                        std::ptr::copy_nonoverlapping(src, out.add(p * 6), 6);
-                    }
-                }
-                // Row-major: 8 x 8 transposes of the rows' runs (two rows of zeros).
-                #[cfg(target_arch = "x86_64")]
-                (1, _, _) if mr == 6 => {
-                    x86::pack_transposed::<6>(out, lhs.ptr.add(i0 * lhs.rs), lhs.rs, h, kc)
-                }
-                _ => {
-                    for p in 0..kc {
-                        for i in 0..mr {
-                            let v = if i < h { lhs.at(i0 + i, p) } else { 0.0 };
-                            *out.add(p * mr + i) = v;
-                        }
-                    }
-                }
-            }
-        }
+/// The runs are readable and `out` is writable for `kc · W` floats.
+unsafe fn copy_runs<const W: usize>(out: *mut f32, src: *const f32, stride: usize, kc: usize) {
+    for p in 0..kc {
+        // SAFETY: as the caller promises.
+        unsafe { std::ptr::copy_nonoverlapping(src.add(p * stride), out.add(p * W), W) };
     }
 }
 
