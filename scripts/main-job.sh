@@ -57,14 +57,17 @@ else
 fi
 
 # 3. Evaluation: 50 seeded episodes (seeds 1000-1049, as LeRobot and the original ACT).
+# The state-only policy sees no image, so the render quality touches only the videos: `fast`
+# (no multisampling, 1024 shadow maps) looks the same at 240x320 and renders in under half the
+# time of `stock`, whose four videos were about half of the evaluations' time.
 ckpt=$train/checkpoints/last
 mkdir -p "$out/eval" "$out/eval_ensemble"
 stamp "evaluating: action queue"
 "$bin/act-eval" rollout --checkpoint "$ckpt" --task transfer_cube --episodes 50 --seed 1000 \
-    --videos 3 --out "$out/eval" --json | tail -1 > "$out/eval/result.json"
+    --videos 3 --quality fast --out "$out/eval" --json | tail -1 > "$out/eval/result.json"
 stamp "evaluating: temporal ensembling 0.01"
 "$bin/act-eval" rollout --checkpoint "$ckpt" --task transfer_cube --episodes 50 --seed 1000 \
-    --ensemble 0.01 --videos 1 --out "$out/eval_ensemble" --json | tail -1 > "$out/eval_ensemble/result.json"
+    --ensemble 0.01 --videos 1 --quality fast --out "$out/eval_ensemble" --json | tail -1 > "$out/eval_ensemble/result.json"
 
 rate() { sed -n 's/.*"success_rate":\([0-9.]*\).*/\1/p' "$1"; }
 q=$(rate "$out/eval/result.json")
