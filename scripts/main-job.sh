@@ -62,12 +62,22 @@ fi
 # time of `stock`, whose four videos were about half of the evaluations' time.
 ckpt=$train/checkpoints/last
 mkdir -p "$out/eval" "$out/eval_ensemble"
-stamp "evaluating: action queue"
+# Side by side: each rollout is mostly one simulator thread, so the two share the cores. The
+# queue's progress shows here, the ensembling's goes to its log.
+stamp "evaluating: action queue, and temporal ensembling 0.01 beside it (log: eval_ensemble/log.txt)"
+"$bin/act-eval" rollout --checkpoint "$ckpt" --task transfer_cube --episodes 50 --seed 1000 \
+    --ensemble 0.01 --videos 1 --quality fast --out "$out/eval_ensemble" --json \
+    > "$out/eval_ensemble/stdout.txt" 2> "$out/eval_ensemble/log.txt" &
+ensemble=$!
+trap 'kill "$ensemble" 2>/dev/null || true' EXIT
 "$bin/act-eval" rollout --checkpoint "$ckpt" --task transfer_cube --episodes 50 --seed 1000 \
     --videos 3 --quality fast --out "$out/eval" --json | tail -1 > "$out/eval/result.json"
-stamp "evaluating: temporal ensembling 0.01"
-"$bin/act-eval" rollout --checkpoint "$ckpt" --task transfer_cube --episodes 50 --seed 1000 \
-    --ensemble 0.01 --videos 1 --quality fast --out "$out/eval_ensemble" --json | tail -1 > "$out/eval_ensemble/result.json"
+if ! wait "$ensemble"; then
+    echo "main-job: the temporal-ensembling evaluation failed; its log:" >&2
+    tail -20 "$out/eval_ensemble/log.txt" >&2
+    exit 1
+fi
+tail -1 "$out/eval_ensemble/stdout.txt" > "$out/eval_ensemble/result.json"
 
 rate() { sed -n 's/.*"success_rate":\([0-9.]*\).*/\1/p' "$1"; }
 q=$(rate "$out/eval/result.json")
