@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Writes a benchmark recording like a real teleoperation bag: two JPEG cameras at 480x640 and
 30 Hz (sensor_msgs/CompressedImage), joint states at 100 Hz and leader commands at 50 Hz, for
-MINUTES minutes, as rosbag2 MCAP (zstd chunks, the ROS 2 default) or a ROS 1 bag (LZ4 chunks).
+MINUTES minutes, as rosbag2 MCAP (zstd chunks, the ROS 2 default since Iron), rosbag2 SQLite
+(`sqlite3`, uncompressed: Humble's default) or a ROS 1 bag (LZ4 chunks).
 
     /tmp/rosbags-venv/bin/python tests/interop/make_rosbag_bench.py /tmp/bench.mcapbag --minutes 2 --storage mcap
     cargo bench -p act-data --bench rosbag -- /tmp/bench.mcapbag
@@ -26,7 +27,7 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("out", type=Path)
     p.add_argument("--minutes", type=float, default=2.0)
-    p.add_argument("--storage", choices=["mcap", "ros1"], default="mcap")
+    p.add_argument("--storage", choices=["mcap", "sqlite3", "ros1"], default="mcap")
     a = p.parse_args()
     ros1 = a.storage == "ros1"
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
@@ -71,6 +72,8 @@ def main() -> None:
     if ros1:
         w = Writer1(a.out)
         w.set_compression(Writer1.CompressionFormat.LZ4)
+    elif a.storage == "sqlite3":
+        w = Writer2(a.out, version=8, storage_plugin=StoragePlugin.SQLITE3)
     else:
         w = Writer2(a.out, version=9, storage_plugin=StoragePlugin.MCAP)
         w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)

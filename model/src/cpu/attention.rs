@@ -30,6 +30,7 @@ use super::base::{SharedOut, f32s, tensor};
 use super::dropout::{Mask, draw_seed};
 use super::gemm::gemm_into;
 use super::profile::{self, Group, PartClock};
+use super::softmax;
 
 /// burn's `MultiHeadAttention` core from the projected `q` (`[B, S1, D]`), `k` and `v`
 /// (`[B, S2, D]`), fused on the Flex device (f32, plain softmax; at inference too, untracked);
@@ -187,7 +188,7 @@ impl TrainAttention for Flex {
                 let pad = &pad[b * n.s2..][..n.s2];
                 let part_start = profile::thread_clock();
                 for row in p.chunks_exact_mut(n.s2) {
-                    softmax_row(row, scale, pad, heads.min_float as f32);
+                    softmax::row(row, scale, pad, heads.min_float as f32);
                 }
                 clock.part(part_start);
                 // The dropout of the weights, then the context: p_dropped · v_bh.
@@ -358,24 +359,6 @@ impl TrainAttention for Flex {
             tensor(dk, vec![n.b, n.s2, n.d]),
             tensor(dv, vec![n.b, n.s2, n.d]),
         )
-    }
-}
-
-/// One row of scores into softmax weights: scaled, padded keys set to `min_float`, then burn's
-/// `exp(x - max) / Σ exp(x - max)`.
-fn softmax_row(row: &mut [f32], scale: f32, pad: &[f32], min_float: f32) {
-    let mut max = f32::NEG_INFINITY;
-    for (x, pad) in row.iter_mut().zip(pad) {
-        *x = if *pad > 0.5 { min_float } else { *x / scale };
-        max = max.max(*x);
-    }
-    let mut sum = 0f32;
-    for x in row.iter_mut() {
-        *x = (*x - max).exp();
-        sum += *x;
-    }
-    for x in row.iter_mut() {
-        *x /= sum;
     }
 }
 

@@ -13,7 +13,8 @@
 //! - Training, as burn backend extensions with their own backward on Flex (burn's ops on every
 //!   other device): [`conv`], the backbone's convolutions with their batch norm, residual and
 //!   ReLU (im2col + gemm, Winograd for 3x3 stride 1); [`linear`], the transformer's linear
-//!   layers (also inference's above a few rows); [`attention`], the attention core;
+//!   layers (also inference's above a few rows); [`attention`], the attention core, with
+//!   [`softmax`] vectorized;
 //!   [`layer_norm`]; [`dropout`], masks hashed from a counter in parallel.
 
 pub mod attention;
@@ -26,6 +27,7 @@ pub mod layer_norm;
 pub mod linear;
 pub mod profile;
 pub mod sgemm;
+pub mod softmax;
 pub mod streamed;
 pub mod trunk;
 pub mod winograd;
