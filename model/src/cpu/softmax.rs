@@ -2,10 +2,10 @@
 //! `min_float`, then burn's `exp(x - max) / Σ exp(x - max)`.
 //!
 //! At AVX2 and above the row runs 8 lanes at a time with a polynomial `exp` (Cephes' `expf`:
-//! a degree-5 polynomial on `[-ln 2 / 2, ln 2 / 2]` scaled by `2^n`, within 2 ulp of the exact
-//! value); the scalar path calls the standard library's `exp`. The two differ in the last bits
-//! only, and the sum's order differs, so results depend on the instruction set as the matrix
-//! kernels' already do.
+//! `2^n · (1 + r + r² · P(r))`, P of degree 5 on `r` in `[-ln 2 / 2, ln 2 / 2]`, within 2 ulp of
+//! the exact value); the scalar path calls the standard library's `exp`. The two differ in the
+//! last bits only, and the sum's order differs, so results depend on the instruction set as the
+//! matrix kernels' already do.
 
 use super::isa::{Isa, isa};
 
@@ -43,7 +43,8 @@ mod avx2 {
     /// Below this `exp` is under f32's smallest normal: the result is 0 (the standard library
     /// would give a subnormal, which no weight of a softmax row with its maximum at 1 notices).
     const EXP_LO: f32 = -87.336_55;
-    /// Above this `2^n` would overflow (never in a softmax, where every argument is at most 0).
+    /// Arguments above this are clamped to it, so that `2^n` stays finite (never in a softmax,
+    /// where every argument is at most 0).
     const EXP_HI: f32 = 88.0;
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     // ln 2 in two parts, so that `x - n·ln 2` is exact for the n that occur.
