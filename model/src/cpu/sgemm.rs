@@ -532,7 +532,10 @@ mod tests {
             [102, 102, 64],
             [300, 40, 513],
         ] {
-            let (a, b) = operands([m, n, k]);
+            // Values that round (unlike `operands`' exact ones, whose sums are exact in any
+            // order), so that a changed reduction order would change the bits.
+            let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.61).cos()).collect();
             let run = |threads: usize| {
                 let mut dst = vec![0f32; m * n];
                 let lhs = Operand {
