@@ -187,11 +187,18 @@ fn server_path() -> Result<PathBuf, EvalError> {
     for b in SERVER.bytes() {
         h = (h ^ b as u64).wrapping_mul(0x100_0000_01b3);
     }
-    let dir = std::env::temp_dir().join("act-rs-sim");
-    std::fs::create_dir_all(&dir).map_err(|e| EvalError::io(&dir, e))?;
+    server_path_in(&std::env::temp_dir().join("act-rs-sim"), h)
+}
+
+fn server_path_in(dir: &Path, h: u64) -> Result<PathBuf, EvalError> {
+    std::fs::create_dir_all(dir).map_err(|e| EvalError::io(dir, e))?;
     let path = dir.join(format!("server-{h:016x}.py"));
     if !path.exists() {
-        let tmp = dir.join(format!(".server-{h:016x}.{}.tmp", std::process::id()));
+        // A temp name of its own per call: simulators started at once from two threads of one
+        // process both find no copy, and a shared temp name was renamed away under the second.
+        static WRITES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = WRITES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let tmp = dir.join(format!(".server-{h:016x}.{}.{n}.tmp", std::process::id()));
         std::fs::write(&tmp, SERVER).map_err(|e| EvalError::io(&tmp, e))?;
         std::fs::rename(&tmp, &path).map_err(|e| EvalError::io(&path, e))?;
     }
@@ -440,4 +447,31 @@ fn obs(m: Message) -> Result<Obs, EvalError> {
             .unwrap_or(0.0),
         images,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Tests start simulators from several threads of one process at once; each must get the
+    /// server's script (a shared temp name failed the later ones with "not found").
+    #[test]
+    fn threads_starting_at_once_all_get_the_script() {
+        let dir = tempfile::tempdir().unwrap();
+        let start = std::sync::Barrier::new(16);
+        std::thread::scope(|s| {
+            let calls: Vec<_> = (0..16)
+                .map(|_| {
+                    s.spawn(|| {
+                        start.wait();
+                        server_path_in(dir.path(), 7)
+                    })
+                })
+                .collect();
+            for c in calls {
+                let path = c.join().unwrap().unwrap();
+                assert_eq!(std::fs::read_to_string(path).unwrap(), SERVER);
+            }
+        });
+    }
 }
