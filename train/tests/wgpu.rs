@@ -2,12 +2,16 @@
 //! through act-train, from one config and seed: the same losses and first-step gradients, a
 //! checkpoint that predicts the same on the other device, and an exact resume on wgpu.
 //!
+//! Both tests compare against one uninterrupted wgpu run ([`wgpu_run`]), trained once per test
+//! process: on software Vulkan each wgpu run costs half a minute of both cores.
+//!
 //!     cargo test -p act-train --features wgpu --test integration wgpu::    # fusion on
 //!     BURN_FUSION_MAX_EXPLORATIONS=0 cargo test ... (the same)            # fusion off
 #![cfg(feature = "wgpu-backend")]
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+use std::sync::OnceLock;
 
 use act_infer::Policy;
 use act_model::weights::read_safetensors_f32;
@@ -83,12 +87,29 @@ fn rel(a: &[f32], b: &[f32]) -> f64 {
     diff / scale.max(1e-6)
 }
 
+/// The uninterrupted wgpu run, with its first step's gradients and act-train's doctor at the
+/// end (the other wgpu runs skip it): trained by whichever test asks first, the other waiting.
+/// Under cargo's scratch directory for this test binary, replaced by each test process.
+fn wgpu_run() -> &'static Path {
+    static RUN: OnceLock<PathBuf> = OnceLock::new();
+    RUN.get_or_init(|| {
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("act-train-wgpu-run");
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir).unwrap();
+        }
+        std::fs::create_dir_all(&dir).unwrap();
+        let out = dir.join("wgpu");
+        train(&out, "wgpu", &["--dump-grads=1"]);
+        out
+    })
+}
+
 #[test]
 fn a_seed_trains_the_same_on_wgpu_as_on_the_cpu() {
     let tmp = tempfile::tempdir().unwrap();
-    let (cpu_out, gpu_out) = (tmp.path().join("cpu"), tmp.path().join("wgpu"));
+    let cpu_out = tmp.path().join("cpu");
     train(&cpu_out, "cpu", &["--dump-grads=1"]);
-    train(&gpu_out, "wgpu", &["--dump-grads=1"]);
+    let gpu_out = wgpu_run().to_path_buf();
 
     let (a, b) = (losses(&cpu_out), losses(&gpu_out));
     assert_eq!(a.len(), 5);
@@ -151,21 +172,25 @@ fn a_seed_trains_the_same_on_wgpu_as_on_the_cpu() {
 #[test]
 fn resume_on_wgpu_continues_the_same_run() {
     let tmp = tempfile::tempdir().unwrap();
-    let (whole, part) = (tmp.path().join("whole"), tmp.path().join("part"));
-    train(&whole, "wgpu", &[]);
-    train(&part, "wgpu", &["training.steps=3", "training.save_freq=3"]);
+    let part = tmp.path().join("part");
+    train(
+        &part,
+        "wgpu",
+        &["training.steps=3", "training.save_freq=3", "--no-doctor"],
+    );
     let o = Command::new(env!("CARGO_BIN_EXE_act-train"))
         .args([
             "--resume",
             part.to_str().unwrap(),
             "--quiet",
+            "--no-doctor",
             "--set",
             "training.steps=5",
         ])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let (a, b) = (losses(&whole), losses(&part));
+    let (a, b) = (losses(wgpu_run()), losses(&part));
     assert_eq!(a.len(), 5);
     assert_eq!(b.len(), 5);
     for ((s, x), (_, y)) in a.iter().zip(&b) {
