@@ -217,10 +217,140 @@ unsafe fn tile_avx512<const R: usize>(xt: &[f32], panel: &[f32]) -> Tile {
     out
 }
 
+/// Rows of sums the AVX2 kernel holds in registers at once: two registers per row (16 columns),
+/// two of weights and one broadcast, 15 of AVX2's 16.
+#[cfg(target_arch = "x86_64")]
+const AVX2_GROUP_ROWS: usize = 6;
+
+/// Steps of `d_in` the AVX2 kernel takes per pass of its row groups: 64 steps of a panel (4 KiB)
+/// stay in L1 while the later groups read them again, so the weights still come from memory
+/// once.
+#[cfg(target_arch = "x86_64")]
+const AVX2_PASS_STEPS: usize = 64;
+
+/// The AVX2 kernel in intrinsics. Sixteen columns of sums take two of AVX2's 16 registers per
+/// row, so more than 6 rows do not fit (written as arrays, 14 rows' sums lived in memory: 7.9
+/// GB/s of weights from cache): the rows go in groups of up to 6 over each run of
+/// [`AVX2_PASS_STEPS`] steps, their sums kept in memory between runs. Each sum is still one fused
+/// multiply-add per step in the order of `d_in`, as in [`tile_body`] and the AVX-512 kernel.
+///
+/// Only a run's first group reads its weights from memory, so every group asks for a share of
+/// the next run's ahead of it, spread evenly over the run: the memory streams while the later
+/// groups multiply (asked for by the first group alone, 14 rows took 0.50-0.54 ms from memory
+/// per 512 x 3200 layer against 0.45).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn tile_avx2<const R: usize>(xt: &[f32], panel: &[f32]) -> Tile {
-    tile_body::<R, true>(xt, panel)
+    use std::arch::x86_64::*;
+    let k = panel.len() / TILE_COLS;
+    assert!(
+        xt.len() >= k * R,
+        "streamed linear: {} inputs for {k} x {R}",
+        xt.len()
+    );
+    let mut sums = [[_mm256_setzero_ps(); 2]; R];
+    // Groups as even as they come (14 rows: 5, 5, 4), the fewer loads per multiply-add.
+    let groups = R.div_ceil(AVX2_GROUP_ROWS);
+    let size = R.div_ceil(groups);
+    for k0 in (0..k).step_by(AVX2_PASS_STEPS) {
+        let k1 = (k0 + AVX2_PASS_STEPS).min(k);
+        let run = Run {
+            xt: &xt[k0 * R..k1 * R],
+            rows: R,
+            panel: &panel[k0 * TILE_COLS..k1 * TILE_COLS],
+            // The next run's weights (past the panel's end: the next panel, which the next
+            // call reads; a prefetch of any address is harmless).
+            next: panel.as_ptr().wrapping_add(k1 * TILE_COLS),
+            groups,
+        };
+        for (j, r0) in (0..R).step_by(size).enumerate() {
+            let group = &mut sums[r0..(r0 + size).min(R)];
+            // SAFETY: AVX2 and FMA as this function; each kernel gets as many sums as its rows.
+            unsafe {
+                match group.len() {
+                    1 => group_avx2::<1>(&run, r0, j, group),
+                    2 => group_avx2::<2>(&run, r0, j, group),
+                    3 => group_avx2::<3>(&run, r0, j, group),
+                    4 => group_avx2::<4>(&run, r0, j, group),
+                    5 => group_avx2::<5>(&run, r0, j, group),
+                    _ => group_avx2::<6>(&run, r0, j, group),
+                }
+            }
+        }
+    }
+    let mut out = [[0f32; TILE_COLS]; STREAM_MAX_ROWS];
+    for (o, s) in out.iter_mut().zip(sums) {
+        // SAFETY: o holds 16 floats.
+        unsafe {
+            _mm256_storeu_ps(o.as_mut_ptr(), s[0]);
+            _mm256_storeu_ps(o.as_mut_ptr().add(8), s[1]);
+        }
+    }
+    out
+}
+
+/// One run of steps of the AVX2 kernel: its inputs (`steps * rows` floats) and weights (`steps *
+/// TILE_COLS`), where the next run's weights start, and how many row groups share the run.
+#[cfg(target_arch = "x86_64")]
+struct Run<'a> {
+    xt: &'a [f32],
+    rows: usize,
+    panel: &'a [f32],
+    next: *const f32,
+    groups: usize,
+}
+
+/// `G` rows of the AVX2 kernel, from row `r0`, over one run: `sums` those rows' sums; group `j`
+/// of the run asks for its share of the next run's weights (one 64-byte step of them every
+/// `groups` steps).
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA; `sums` must hold `G` rows.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn group_avx2<const G: usize>(
+    run: &Run,
+    r0: usize,
+    j: usize,
+    sums: &mut [[std::arch::x86_64::__m256; 2]],
+) {
+    use std::arch::x86_64::*;
+    let (steps, rows, n) = (run.panel.len() / TILE_COLS, run.rows, run.groups);
+    assert!(r0 + G <= rows && run.xt.len() >= steps * rows && sums.len() >= G);
+    let mut acc = [[_mm256_setzero_ps(); 2]; G];
+    for g in 0..G {
+        acc[g] = sums[g];
+    }
+    // Step c = j * steps + s of the run's n * steps asks for the next run's step c / n when c is
+    // a multiple of n.
+    let c0 = j * steps;
+    let (mut until, mut ahead) = (
+        (n - c0 % n) % n,
+        run.next.wrapping_add(c0.div_ceil(n) * TILE_COLS),
+    );
+    let (mut w, mut x) = (run.panel.as_ptr(), run.xt.as_ptr().wrapping_add(r0));
+    for _ in 0..steps {
+        if until == 0 {
+            _mm_prefetch::<_MM_HINT_T0>(ahead.cast());
+            ahead = ahead.wrapping_add(TILE_COLS);
+            until = n;
+        }
+        until -= 1;
+        // SAFETY: each step reads TILE_COLS = 16 floats of the panel and G of the step's `rows`
+        // inputs from r0, inside the slices by the assert.
+        unsafe {
+            let (w0, w1) = (_mm256_loadu_ps(w), _mm256_loadu_ps(w.add(8)));
+            for (g, a) in acc.iter_mut().enumerate() {
+                let b = _mm256_broadcast_ss(&*x.add(g));
+                a[0] = _mm256_fmadd_ps(b, w0, a[0]);
+                a[1] = _mm256_fmadd_ps(b, w1, a[1]);
+            }
+        }
+        w = w.wrapping_add(TILE_COLS);
+        x = x.wrapping_add(rows);
+    }
+    sums[..G].copy_from_slice(&acc);
 }
 
 unsafe fn tile_generic<const R: usize>(xt: &[f32], panel: &[f32]) -> Tile {
@@ -255,8 +385,9 @@ mod tests {
     use burn::tensor::{Device, Distribution};
 
     /// The streamed path against burn's Linear, at widths that leave a partial panel and a
-    /// partial column block, row counts 1, 3, 8, 14 and 16 (each its own kernel); above
-    /// STREAM_MAX_ROWS the call goes to burn.
+    /// partial column block, row counts 1, 3, 8, 11, 14 and 16 (each its own kernel; at AVX2
+    /// in row groups, over runs of 64 steps of `d_in` and a partial one); above STREAM_MAX_ROWS
+    /// the call goes to burn.
     #[test]
     fn matches_burn_linear() {
         let device = Device::flex();
@@ -264,6 +395,8 @@ mod tests {
             (1, 7, 5),
             (3, 512, 3200),
             (14, 64, 300),
+            (14, 200, 48),
+            (11, 129, 20),
             (8, 40, 70),
             (16, 48, 33),
             (17, 96, 260),
