@@ -6,7 +6,7 @@
 use burn::module::Module;
 use burn::nn::attention::{MultiHeadAttention, MultiHeadAttentionConfig};
 use burn::nn::{Dropout, DropoutConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
-use burn::tensor::activation::{gelu, quiet_softmax, relu, softmax};
+use burn::tensor::activation::{gelu, quiet_softmax, softmax};
 use burn::tensor::{Bool, Device, Tensor};
 
 use crate::ModelError;
@@ -156,8 +156,8 @@ impl FeedForward {
             (Some([l1, _]), Activation::Gelu) => gelu(l1.forward(&self.linear1, x)),
             (None, Activation::Gelu) => gelu(linear(&self.linear1, x)),
             // Glu is refused by ActConfig::validate.
-            (Some([l1, _]), _) if l1.streams(&x) => relu(l1.forward(&self.linear1, x)),
-            _ => linear_relu(&self.linear1, x),
+            (Some([l1, _]), _) => l1.forward_relu(&self.linear1, x),
+            (None, _) => linear_relu(&self.linear1, x),
         };
         match &self.cpu {
             Some([_, l2]) => l2.forward(&self.linear2, h),

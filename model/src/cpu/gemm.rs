@@ -12,7 +12,8 @@ use rayon::prelude::*;
 
 use super::base::SharedOut;
 use super::isa::{Isa, isa};
-use super::sgemm::{self, Operand};
+use super::sgemm::{self, Operand, Rhs};
+use super::streamed::Panels;
 
 pub(crate) use ::gemm::Parallelism;
 
@@ -129,11 +130,11 @@ pub(crate) unsafe fn gemm_call(
                     cs: lhs.1,
                     rs: lhs.2,
                 },
-                Operand {
+                Rhs::Strided(Operand {
                     ptr: rhs.0,
                     cs: rhs.1,
                     rs: rhs.2,
-                },
+                }),
                 match parallelism {
                     Parallelism::None => 1,
                     Parallelism::Rayon(0) => rayon::current_num_threads(),
@@ -145,6 +146,91 @@ pub(crate) unsafe fn gemm_call(
             #[cfg(target_arch = "x86_64")]
             (Isa::Avx2, _) => avx2_gemm(args),
             _ => portable_gemm(args),
+        }
+    }
+}
+
+/// Whether [`gemm_slivers`] runs here: our AVX2 kernel, not the gemm crate's.
+pub(crate) fn slivers_run() -> bool {
+    sgemm::supports(isa()) && !crate_kernels()
+}
+
+/// `dst[m x n] (+)= lhs[m x k] · W` for weights `W` packed once in slivers (`panels`), on our
+/// AVX2 kernel at any row count: nothing to pack per call, so a tile of a few rows does not
+/// repack the whole weight matrix. Only where [`slivers_run`].
+///
+/// # Safety
+/// As [`gemm_call`]'s for `dst`.
+pub(crate) unsafe fn gemm_slivers(
+    m: usize,
+    (dst, dst_rs): (*mut f32, usize),
+    read_dst: bool,
+    lhs: (&[f32], usize, usize),
+    panels: &Panels,
+    parallelism: Parallelism,
+) {
+    let (k, n) = (panels.d_in(), panels.d_out());
+    assert!(slivers_run() && panels.sliver_cols() == sgemm::NR);
+    let span = (m.max(1) - 1) * lhs.2 + (k.max(1) - 1) * lhs.1 + 1;
+    assert!(
+        lhs.0.len() >= span,
+        "packed product: {} inputs for {m} x {k}",
+        lhs.0.len()
+    );
+    // SAFETY: the asserts keep lhs inside its slice, and our kernel on a CPU that runs it; the
+    // slivers hold every column of W, zero-padded to whole slivers; dst as the caller promises.
+    unsafe {
+        sgemm::sgemm(
+            isa(),
+            [m, n, k],
+            (dst, dst_rs),
+            read_dst,
+            Operand {
+                ptr: lhs.0.as_ptr(),
+                cs: lhs.1,
+                rs: lhs.2,
+            },
+            Rhs::Slivers {
+                ptr: panels.as_ptr(),
+                k,
+            },
+            match parallelism {
+                Parallelism::None => 1,
+                Parallelism::Rayon(0) => rayon::current_num_threads(),
+                Parallelism::Rayon(t) => t,
+            },
+        );
+    }
+}
+
+/// [`gemm_slivers`] where it runs, else [`gemm_call`] on `w`, the same `k x n` weights
+/// row-major.
+///
+/// # Safety
+/// As [`gemm_call`]'s for `dst`.
+pub(crate) unsafe fn gemm_packed(
+    m: usize,
+    dst: (*mut f32, usize),
+    read_dst: bool,
+    lhs: (&[f32], usize, usize),
+    (w, panels): (&[f32], &Panels),
+    parallelism: Parallelism,
+) {
+    let (k, n) = (panels.d_in(), panels.d_out());
+    assert_eq!(w.len(), k * n, "packed product: weights of {k} x {n}");
+    // SAFETY: as the caller promises; w is k x n row-major.
+    unsafe {
+        if slivers_run() {
+            gemm_slivers(m, dst, read_dst, lhs, panels, parallelism);
+        } else {
+            gemm_call(
+                [m, n, k],
+                dst,
+                read_dst,
+                lhs,
+                (w.as_ptr(), 1, n),
+                parallelism,
+            );
         }
     }
 }

@@ -28,6 +28,10 @@ const MC: usize = 96;
 /// Columns of the right operand packed at once (a multiple of `NR`).
 const NC: usize = 2048;
 
+/// The AVX2 tile's columns: the slivers of a pre-packed right operand ([`Rhs::Slivers`]) must
+/// be this wide.
+pub(crate) const NR: usize = 16;
+
 /// Products of fewer output rows go to the gemm crate's kernels: ours packs the whole right
 /// operand every call, which a few rows (the inference trunk's deep layers: 48 pixels against
 /// 2304 x 256 weights at 96x128) do not repay.
@@ -71,6 +75,20 @@ impl Operand {
     }
 }
 
+/// The right operand: strided (packed per block by [`serial`]), or already in `NR`-column
+/// slivers of all `k` steps each, sliver `s` at `ptr + s · k · NR`, zeros past the last column
+/// ([`super::streamed::Panels`]: weights packed once at load, so a product of a few rows does not
+/// pack them again every call).
+#[derive(Clone, Copy)]
+pub(crate) enum Rhs {
+    Strided(Operand),
+    Slivers { ptr: *const f32, k: usize },
+}
+
+// SAFETY: as Operand's.
+unsafe impl Send for Rhs {}
+unsafe impl Sync for Rhs {}
+
 /// A microkernel: `c[MR x NR] (+)= a_sliver · b_sliver` over `kc` steps, `c` row-major with
 /// rows `rs_c` apart.
 type Kernel =
@@ -90,7 +108,7 @@ fn tile(isa: Isa) -> Option<Tile> {
         match isa {
             Isa::Avx2 => Some(Tile {
                 mr: 6,
-                nr: 16,
+                nr: NR,
                 kernel: x86::kernel_6x16,
             }),
             Isa::Avx512 | Isa::Sse | Isa::Generic => None,
@@ -121,7 +139,7 @@ pub(crate) unsafe fn sgemm(
     (dst, dst_rs): (*mut f32, usize),
     read_dst: bool,
     lhs: Operand,
-    rhs: Operand,
+    rhs: Rhs,
     threads: usize,
 ) {
     let Some(t) = tile(isa) else {
@@ -194,7 +212,7 @@ unsafe fn serial(
     dst_rs: usize,
     read_dst: bool,
     lhs: Operand,
-    rhs: Operand,
+    rhs: Rhs,
 ) {
     with_buffer(&PACKED_B, |b| {
         with_buffer(&PACKED_A, |a_buf| {
@@ -205,15 +223,27 @@ unsafe fn serial(
                     let kc = KC.min(k - pc);
                     // A later block of the reduction adds to what the earlier ones wrote.
                     let add = read_dst || pc > 0;
-                    // SAFETY: rows pc..pc+kc and columns jc..jc+nc are inside rhs.
-                    unsafe { pack(b, rhs.offset(pc, jc), kc, nc, t.nr) };
+                    // The block's slivers: where they start, and how far apart.
+                    let (b_block, b_stride) = match rhs {
+                        Rhs::Strided(op) => {
+                            // SAFETY: rows pc..pc+kc and columns jc..jc+nc are inside rhs.
+                            unsafe { pack(b, op.offset(pc, jc), kc, nc, t.nr) };
+                            (b.as_ptr(), kc * t.nr)
+                        }
+                        // Columns from jc (a multiple of NR: the threads' and the blocks'
+                        // splits are), steps from pc, in slivers of all k steps.
+                        Rhs::Slivers { ptr, k } => (
+                            ptr.wrapping_add((jc / t.nr) * k * t.nr + pc * t.nr),
+                            k * t.nr,
+                        ),
+                    };
                     for ic in (m0..m1).step_by(MC) {
                         let mc = MC.min(m1 - ic);
                         // SAFETY: rows ic..ic+mc and columns pc..pc+kc are inside lhs.
                         unsafe { pack(a_buf, lhs.offset(ic, pc).transposed(), kc, mc, t.mr) };
                         for jr in 0..nc.div_ceil(t.nr) {
                             let nr = t.nr.min(nc - jr * t.nr);
-                            let bs = b[jr * kc * t.nr..].as_ptr();
+                            let bs = b_block.wrapping_add(jr * b_stride);
                             for ir in 0..mc.div_ceil(t.mr) {
                                 let mr = t.mr.min(mc - ir * t.mr);
                                 let a = a_buf[ir * kc * t.mr..].as_ptr();
@@ -556,13 +586,70 @@ mod tests {
                         (dst.as_mut_ptr(), n),
                         false,
                         lhs,
-                        rhs,
+                        Rhs::Strided(rhs),
                         threads,
                     )
                 });
                 dst
             };
             assert!(run(1) == run(2), "{m}x{n}x{k}: one thread and two differ");
+        }
+    }
+
+    /// Weights packed once in slivers ([`Rhs::Slivers`], from [`Panels`]) give the bits the
+    /// strided operand, packed per call, gives: the same kernel over the same blocks. Shapes
+    /// with a partial last sliver, several reduction blocks and both splits across threads.
+    #[test]
+    fn slivers_give_the_strided_bits() {
+        use super::super::streamed::Panels;
+        if super::super::isa::detected() < Isa::Avx2 {
+            return;
+        }
+        for ([m, n, k], threads) in [
+            ([16, 256, 2304], 2),
+            ([48, 128, 1152], 1),
+            ([100, 3200, 512], 2),
+            ([300, 40, 513], 2),
+            ([7, 33, 600], 1),
+        ] {
+            let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.61).cos()).collect();
+            let panels = Panels::new(&b, k, n);
+            let lhs = Operand {
+                ptr: a.as_ptr(),
+                cs: 1,
+                rs: k,
+            };
+            let run = |rhs: Rhs| {
+                let mut dst = vec![0f32; m * n];
+                // SAFETY: dst holds m x n floats; lhs is m x k row-major, rhs k x n (strided
+                // row-major, or its slivers).
+                unsafe {
+                    sgemm(
+                        Isa::Avx2,
+                        [m, n, k],
+                        (dst.as_mut_ptr(), n),
+                        false,
+                        lhs,
+                        rhs,
+                        threads,
+                    )
+                };
+                dst
+            };
+            let strided = run(Rhs::Strided(Operand {
+                ptr: b.as_ptr(),
+                cs: 1,
+                rs: n,
+            }));
+            let slivers = run(Rhs::Slivers {
+                ptr: panels.as_ptr(),
+                k,
+            });
+            assert!(
+                strided == slivers,
+                "{m}x{n}x{k}: slivers and strided differ"
+            );
         }
     }
 
@@ -601,7 +688,7 @@ mod tests {
                 (dst.as_mut_ptr(), rs),
                 read,
                 lhs,
-                rhs,
+                Rhs::Strided(rhs),
                 threads,
             )
         };

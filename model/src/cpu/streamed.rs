@@ -53,6 +53,24 @@ impl Panels {
         }
     }
 
+    pub(crate) fn d_in(&self) -> usize {
+        self.d_in
+    }
+
+    pub(crate) fn d_out(&self) -> usize {
+        self.d_out
+    }
+
+    /// Columns per panel (the slivers a matrix kernel reads them as).
+    pub(crate) fn sliver_cols(&self) -> usize {
+        TILE_COLS
+    }
+
+    /// The first panel: panel `p` starts `p * d_in * TILE_COLS` floats on.
+    pub(crate) fn as_ptr(&self) -> *const f32 {
+        self.panels.as_ptr()
+    }
+
     /// A few rows (up to [`STREAM_MAX_ROWS`]) through the weights in one pass: each weight read
     /// once, the sums for every row and `TILE_COLS` columns held in registers over the whole of
     /// `d_in`. (Groups of 4 rows, each reading a panel again, left the memory idle while the
@@ -133,24 +151,69 @@ impl CpuLinear {
     /// `x [B, S, d_in]` to `[B, S, d_out]`; the same function as `linear.forward(x)`, which it
     /// falls back to should `x` not be plain f32 data.
     pub fn forward(&self, linear: &Linear, x: Tensor<3>) -> Tensor<3> {
-        if !self.streams(&x) {
-            return super::linear::linear(linear, x);
+        self.forward_act(linear, x, false)
+    }
+
+    /// `relu(linear.forward(x))`, as [`forward`](Self::forward).
+    pub fn forward_relu(&self, linear: &Linear, x: Tensor<3>) -> Tensor<3> {
+        self.forward_act(linear, x, true)
+    }
+
+    /// Up to [`STREAM_MAX_ROWS`] rows streamed; more on our AVX2 kernel reading the packed
+    /// weights (a gemm packed all of them again every call: 13 MB for the decoder's
+    /// feed-forward), else burn's linear.
+    fn forward_act(&self, linear: &Linear, x: Tensor<3>, relu: bool) -> Tensor<3> {
+        let fallback = |x| match relu {
+            true => super::linear::linear_relu(linear, x),
+            false => super::linear::linear(linear, x),
+        };
+        let streams = self.streams(&x);
+        let [b, s, d] = x.dims();
+        if d != self.weight.d_in || !(streams || super::gemm::slivers_run()) {
+            return fallback(x);
         }
-        let [b, s, _] = x.dims();
-        let flop = 2 * (b * s * self.weight.d_in * self.weight.d_out) as u64;
+        let (rows, n) = (b * s, self.weight.d_out);
+        let flop = 2 * (rows * d * n) as u64;
         let _span = profile::span(profile::linear_group(), flop);
         let Ok(data) = x.clone().into_data().convert::<f32>().try_into_vec::<f32>() else {
-            return super::linear::linear(linear, x);
+            return fallback(x);
         };
-        let mut out = self.weight.stream(&data, b * s);
-        if let Some(bias) = &self.bias {
-            for row in out.chunks_exact_mut(self.weight.d_out) {
-                for (v, b) in row.iter_mut().zip(bias) {
-                    *v += b;
+        let mut out = if streams {
+            let mut out = self.weight.stream(&data, rows);
+            if let Some(bias) = &self.bias {
+                for row in out.chunks_exact_mut(n) {
+                    for (v, b) in row.iter_mut().zip(bias) {
+                        *v += b;
+                    }
                 }
             }
+            out
+        } else {
+            // The bias first, then the product added to it, as burn's fused linear does.
+            let mut out = match &self.bias {
+                Some(bias) => bias.repeat(rows),
+                None => vec![0f32; rows * n],
+            };
+            // SAFETY: out is rows x n row-major, data rows x d_in (d == d_in), read and added to.
+            unsafe {
+                super::gemm::gemm_slivers(
+                    rows,
+                    (out.as_mut_ptr(), n),
+                    true,
+                    (&data, 1, d),
+                    &self.weight,
+                    super::gemm::Parallelism::Rayon(0),
+                );
+            }
+            out
+        };
+        if relu {
+            // A select rather than `max`: a NaN stays NaN, as in torch's relu.
+            for v in out.iter_mut() {
+                *v = if *v < 0.0 { 0.0 } else { *v };
+            }
         }
-        Tensor::from_data(TensorData::new(out, [b, s, self.weight.d_out]), &x.device())
+        Tensor::from_data(TensorData::new(out, [b, s, n]), &x.device())
     }
 
     /// Whether `x` streams (at most [`STREAM_MAX_ROWS`] rows of `d_in`); else a gemm

@@ -17,7 +17,7 @@
 use burn::tensor::{Device, Tensor, TensorData};
 use rayon::prelude::*;
 
-use super::gemm::{Parallelism, gemm_call};
+use super::gemm::{Parallelism, gemm_packed};
 use super::profile::{self, Group};
 use super::streamed::{Panels, STREAM_MAX_ROWS};
 use super::winograd::{self, WINOGRAD_MIN_PIXELS, winograd_tile};
@@ -77,10 +77,12 @@ struct PackedConv {
     bias: Vec<f32>,
     /// For 3x3 stride-1 convolutions: the weights transformed for [`super::winograd`].
     winograd: Option<winograd::Weights>,
-    /// For layer4 and the projection (512 output channels): the weights packed for streaming,
-    /// for maps of at most [`STREAM_MAX_ROWS`] pixels (3x4 at 96x128), where the gemm's
-    /// packing of 9.4 MB of weights per convolution costs more than its products.
-    streamed: Option<Panels>,
+    /// The weights packed once in 16-column panels: streamed on maps of at most
+    /// [`STREAM_MAX_ROWS`] pixels (layer4 at 96x128), where a gemm's packing of 9.4 MB of
+    /// weights per convolution costs more than its products, and read as they are by our AVX2
+    /// kernel for every im2col tile ([`gemm_packed`]): a gemm packed the whole weight matrix
+    /// again for each tile (layer3 at 96x128: 2.4 MB for each of three 16-row tiles).
+    panels: Panels,
 }
 
 /// About how many f32 one im2col tile holds (256 KiB: in L2 with the gemm's packed panels).
@@ -127,7 +129,7 @@ impl PackedConv {
         };
         let winograd = (k == 3 && stride == 1 && pad == 1 && winograd::supports(cin, cout))
             .then(|| winograd::Weights::new(w, cin, cout, winograd_tile(cout)));
-        let streamed = (cout >= 512).then(|| Panels::new(&weight, k * k * cin, cout));
+        let panels = Panels::new(&weight, k * k * cin, cout);
         Ok(Self {
             k,
             stride,
@@ -137,7 +139,7 @@ impl PackedConv {
             weight,
             bias,
             winograd,
-            streamed,
+            panels,
         })
     }
 
@@ -249,14 +251,14 @@ impl PackedConv {
         let m = dst.len() / n;
         assert_eq!(lhs.len(), m * kdim, "CPU trunk: im2col tile size");
         // SAFETY: dst is m x n row-major, lhs m x kdim row-major (asserted), weight kdim x n
-        // row-major; without read_dst dst is only written.
+        // row-major and its panels; without read_dst dst is only written.
         unsafe {
-            gemm_call(
-                [m, n, kdim],
+            gemm_packed(
+                m,
                 (dst.as_mut_ptr(), n),
                 false,
                 (lhs, 1, kdim),
-                (self.weight.as_ptr(), 1, n),
+                (&self.weight, &self.panels),
                 par,
             );
         }
@@ -275,7 +277,8 @@ impl PackedConv {
         let n = self.cout;
         // A 1x1 stride-1 convolution reads the NHWC map as it is: no im2col.
         let direct = self.k == 1 && self.stride == 1 && self.pad == 0;
-        if let Some(panels) = self.streamed.as_ref().filter(|_| rows <= STREAM_MAX_ROWS) {
+        if rows <= STREAM_MAX_ROWS {
+            let panels = &self.panels;
             let mut col = Vec::new();
             let lhs: &[f32] = if direct {
                 &x.data
