@@ -382,6 +382,8 @@ unsafe fn group_avx2<const G: usize>(
     let (steps, rows, n) = (run.panel.len() / TILE_COLS, run.rows, run.groups);
     assert!(r0 + G <= rows && run.xt.len() >= steps * rows && sums.len() >= G);
     let mut acc = [[_mm256_setzero_ps(); 2]; G];
+    // Element by element, as measured (a `copy_from_slice` version ran no faster).
+    #[allow(clippy::manual_memcpy)]
     for g in 0..G {
         acc[g] = sums[g];
     }
