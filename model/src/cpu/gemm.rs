@@ -13,7 +13,6 @@ use rayon::prelude::*;
 use super::base::SharedOut;
 use super::isa::{Isa, isa};
 use super::sgemm::{self, Operand, Rhs};
-use super::streamed::Panels;
 
 pub(crate) use ::gemm::Parallelism;
 
@@ -155,9 +154,10 @@ pub(crate) fn slivers_run() -> bool {
     sgemm::supports(isa()) && !crate_kernels()
 }
 
-/// `dst[m x n] (+)= lhs[m x k] · W` for weights `W` packed once in slivers (`panels`), on our
-/// AVX2 kernel at any row count: nothing to pack per call, so a tile of a few rows does not
-/// repack the whole weight matrix. Only where [`slivers_run`].
+/// `dst[m x n] (+)= lhs[m x k] · W` for weights `W` (`k x n`) packed once in 16-column slivers
+/// of all `k` steps each, zeros past the last column (`super::streamed::Panels`), on our AVX2
+/// kernel at any row count: nothing to pack per call, so a tile of a few rows does not repack
+/// the whole weight matrix. Only where [`slivers_run`].
 ///
 /// # Safety
 /// As [`gemm_call`]'s for `dst`.
@@ -166,11 +166,18 @@ pub(crate) unsafe fn gemm_slivers(
     (dst, dst_rs): (*mut f32, usize),
     read_dst: bool,
     lhs: (&[f32], usize, usize),
-    panels: &Panels,
+    (slivers, [k, n]): (&[f32], [usize; 2]),
     parallelism: Parallelism,
 ) {
-    let (k, n) = (panels.d_in(), panels.d_out());
-    assert!(slivers_run() && panels.sliver_cols() == sgemm::NR);
+    assert!(
+        slivers_run(),
+        "packed product: our kernel does not run here"
+    );
+    assert!(
+        slivers.len() >= n.div_ceil(sgemm::NR) * k * sgemm::NR,
+        "packed product: {} floats of slivers for {k} x {n}",
+        slivers.len()
+    );
     let span = (m.max(1) - 1) * lhs.2 + (k.max(1) - 1) * lhs.1 + 1;
     assert!(
         lhs.0.len() >= span,
@@ -191,7 +198,7 @@ pub(crate) unsafe fn gemm_slivers(
                 rs: lhs.2,
             },
             Rhs::Slivers {
-                ptr: panels.as_ptr(),
+                ptr: slivers.as_ptr(),
                 k,
             },
             match parallelism {
@@ -204,7 +211,7 @@ pub(crate) unsafe fn gemm_slivers(
 }
 
 /// [`gemm_slivers`] where it runs, else [`gemm_call`] on `w`, the same `k x n` weights
-/// row-major.
+/// row-major as the slivers.
 ///
 /// # Safety
 /// As [`gemm_call`]'s for `dst`.
@@ -213,15 +220,14 @@ pub(crate) unsafe fn gemm_packed(
     dst: (*mut f32, usize),
     read_dst: bool,
     lhs: (&[f32], usize, usize),
-    (w, panels): (&[f32], &Panels),
+    (w, slivers, [k, n]): (&[f32], &[f32], [usize; 2]),
     parallelism: Parallelism,
 ) {
-    let (k, n) = (panels.d_in(), panels.d_out());
     assert_eq!(w.len(), k * n, "packed product: weights of {k} x {n}");
     // SAFETY: as the caller promises; w is k x n row-major.
     unsafe {
         if slivers_run() {
-            gemm_slivers(m, dst, read_dst, lhs, panels, parallelism);
+            gemm_slivers(m, dst, read_dst, lhs, (slivers, [k, n]), parallelism);
         } else {
             gemm_call(
                 [m, n, k],

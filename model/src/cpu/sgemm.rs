@@ -643,7 +643,7 @@ mod tests {
                 rs: n,
             }));
             let slivers = run(Rhs::Slivers {
-                ptr: panels.as_ptr(),
+                ptr: panels.slivers().0.as_ptr(),
                 k,
             });
             assert!(

@@ -53,22 +53,10 @@ impl Panels {
         }
     }
 
-    pub(crate) fn d_in(&self) -> usize {
-        self.d_in
-    }
-
-    pub(crate) fn d_out(&self) -> usize {
-        self.d_out
-    }
-
-    /// Columns per panel (the slivers a matrix kernel reads them as).
-    pub(crate) fn sliver_cols(&self) -> usize {
-        TILE_COLS
-    }
-
-    /// The first panel: panel `p` starts `p * d_in * TILE_COLS` floats on.
-    pub(crate) fn as_ptr(&self) -> *const f32 {
-        self.panels.as_ptr()
+    /// The panels as the slivers [`super::gemm::gemm_slivers`] reads, with their `[k, n]`:
+    /// panel `p` is `d_in x 16`, `p * d_in * 16` floats on.
+    pub(crate) fn slivers(&self) -> (&[f32], [usize; 2]) {
+        (&self.panels, [self.d_in, self.d_out])
     }
 
     /// A few rows (up to [`STREAM_MAX_ROWS`]) through the weights in one pass: each weight read
@@ -201,7 +189,7 @@ impl CpuLinear {
                     (out.as_mut_ptr(), n),
                     true,
                     (&data, 1, d),
-                    &self.weight,
+                    self.weight.slivers(),
                     super::gemm::Parallelism::Rayon(0),
                 );
             }
@@ -224,8 +212,9 @@ impl CpuLinear {
     }
 }
 
-/// Columns of one output tile of the streaming kernel: one AVX-512 register per row.
-const TILE_COLS: usize = 16;
+/// Columns of one output tile of the streaming kernel: one AVX-512 register per row. Also the
+/// AVX2 matrix kernel's tile width, so that it reads the panels as its slivers.
+const TILE_COLS: usize = super::sgemm::NR;
 /// A kernel's sums: its first `R` rows (up to [`STREAM_MAX_ROWS`], 16 registers of AVX-512's
 /// 32).
 type Tile = [[f32; TILE_COLS]; STREAM_MAX_ROWS];
@@ -299,8 +288,8 @@ const AVX2_PASS_STEPS: usize = 64;
 ///
 /// Only a run's first group reads its weights from memory, so every group asks for a share of
 /// the next run's ahead of it, spread evenly over the run: the memory streams while the later
-/// groups multiply (asked for by the first group alone, 14 rows took 0.50-0.54 ms from memory
-/// per 512 x 3200 layer against 0.45).
+/// groups multiply (asked for by the first group alone, 14 rows took 0.42-0.54 ms from memory
+/// per 512 x 3200 layer over six runs, against 0.40-0.44).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn tile_avx2<const R: usize>(xt: &[f32], panel: &[f32]) -> Tile {

@@ -258,7 +258,10 @@ impl PackedConv {
                 (dst.as_mut_ptr(), n),
                 false,
                 (lhs, 1, kdim),
-                (&self.weight, &self.panels),
+                {
+                    let (slivers, kn) = self.panels.slivers();
+                    (&self.weight, slivers, kn)
+                },
                 par,
             );
         }
