@@ -68,9 +68,11 @@ def main() -> None:
         "first_call_ms": first, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "device": "cpu (PyTorch eager fp32)", "threads": a.threads, "iters": a.iters,
         "config": a.preset, "torch": torch.__version__,
-        # The ATen kernels in use (ATEN_CPU_CAPABILITY caps them; ONEDNN_MAX_CPU_ISA caps oneDNN's).
+        # The ATen kernels in use (ATEN_CPU_CAPABILITY caps them; ONEDNN_MAX_CPU_ISA caps oneDNN's,
+        # MKL_ENABLE_INSTRUCTIONS MKL's SGEMM, which runs the linear layers).
         "isa": torch.backends.cpu.get_cpu_capability(),
         "onednn_max_isa": os.environ.get("ONEDNN_MAX_CPU_ISA", "native"),
+        "mkl_instructions": os.environ.get("MKL_ENABLE_INSTRUCTIONS", "native"),
     }))
 
 

@@ -71,9 +71,11 @@ def main() -> None:
         "samples_per_s": b * 1e3 / q(0.5),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "torch": torch.__version__,
-        # The ATen kernels in use (ATEN_CPU_CAPABILITY caps them; ONEDNN_MAX_CPU_ISA caps oneDNN's).
+        # The ATen kernels in use (ATEN_CPU_CAPABILITY caps them; ONEDNN_MAX_CPU_ISA caps oneDNN's,
+        # MKL_ENABLE_INSTRUCTIONS MKL's SGEMM, which runs the linear layers).
         "isa": torch.backends.cpu.get_cpu_capability(),
         "onednn_max_isa": os.environ.get("ONEDNN_MAX_CPU_ISA", "native"),
+        "mkl_instructions": os.environ.get("MKL_ENABLE_INSTRUCTIONS", "native"),
     }))
 
 
