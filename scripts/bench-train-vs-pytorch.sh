@@ -23,7 +23,7 @@ pt=$(env ${pt_env[@]+"${pt_env[@]}"} HF_HUB_OFFLINE=1 "$py" tests/interop/bench_
 python3 - "$rs" "$pt" "$round" "$base" <<'PY'
 import json, sys
 rs, pt, base = json.loads(sys.argv[1]), json.loads(sys.argv[2]), json.loads(sys.argv[4])
-print(f"round {sys.argv[3]}: training step, {rs['config']}, batch {rs['batch_size']}, {rs['threads']} threads, {rs['steps']} steps, act-rs at {rs['isa']}, PyTorch {pt['torch']} at {pt['isa']} (oneDNN {pt['onednn_max_isa']}, MKL {pt.get('mkl_instructions', 'native')})")
+print(f"round {sys.argv[3]}: training step, {rs['config']}, batch {rs['batch_size']}, {rs['threads']} threads, {rs['steps']} steps, act-rs at {rs['isa']}, PyTorch {pt['torch']} at {pt['isa']} (oneDNN {pt['onednn_max_isa']}, MKL {pt['mkl_instructions']})")
 print(f"{'':22}{'act-rs':>12}{'PyTorch':>12}{'ratio':>8}")
 for k in ["step_median_ms", "step_min_ms", "step_p90_ms", "first_step_ms", "peak_rss_mb"]:
     a, b = rs[k], pt[k]

@@ -23,7 +23,7 @@ pt=$(env ${pt_env[@]+"${pt_env[@]}"} HF_HUB_OFFLINE=1 "$py" tests/interop/bench_
 python3 - "$rs" "$pt" "$round" "$base" <<'PY'
 import json, sys
 rs, pt, base = json.loads(sys.argv[1]), json.loads(sys.argv[2]), json.loads(sys.argv[4])
-print(f"round {sys.argv[3]}: preset {rs['config']}, {rs['threads']} threads, act-rs at {rs['isa']}, PyTorch {pt['torch']} at {pt['isa']} (oneDNN {pt['onednn_max_isa']}, MKL {pt.get('mkl_instructions', 'native')})")
+print(f"round {sys.argv[3]}: preset {rs['config']}, {rs['threads']} threads, act-rs at {rs['isa']}, PyTorch {pt['torch']} at {pt['isa']} (oneDNN {pt['onednn_max_isa']}, MKL {pt['mkl_instructions']})")
 print(f"{'':22}{'act-rs':>12}{'PyTorch':>12}{'ratio':>8}")
 for k in ["chunk", "select_ensemble", "select_queue"]:
     a, b = rs[k]["median_ms"], pt[k]["median_ms"]
