@@ -4,6 +4,7 @@
 
 use crate::ModelError;
 use crate::cpu::conv::{Epilogue, conv2d, conv2d_bn, train_padding};
+use crate::cpu::stem::stem;
 use crate::cpu::trunk::{BlockWeights, ConvWeights, TrunkWeights};
 use burn::module::{Module, Param};
 use burn::nn::PaddingConfig2d;
@@ -87,13 +88,8 @@ fn conv_bn(
     residual: Option<Tensor<4>>,
     relu: bool,
 ) -> Tensor<4> {
-    if let (false, None, Some(padding)) = (bn.folded, &conv.bias, train_padding(conv, &x)) {
-        let (scale, shift) = bn.scale_shift();
-        let values = |t: Tensor<1>| t.into_data().convert::<f32>().try_into_vec::<f32>();
-        if let (Ok(scale), Ok(shift)) = (values(scale), values(shift)) {
-            let epilogue = Epilogue { scale, shift, relu };
-            return conv2d_bn(conv, padding, x, residual, epilogue);
-        }
+    if let Some((padding, epilogue)) = fused_epilogue(conv, bn, &x, relu) {
+        return conv2d_bn(conv, padding, x, residual, epilogue);
     }
     let y = bn.forward(conv2d(conv, x));
     let y = match residual {
@@ -101,6 +97,25 @@ fn conv_bn(
         None => y,
     };
     if relu { activation::relu(y) } else { y }
+}
+
+/// The convolution's padding and the [`Epilogue`] of `bn` (and ReLU) after it where the CPU
+/// training kernels take them: a bias-free convolution [`train_padding`] accepts, before a batch
+/// norm not yet folded. `None` for burn's ops.
+fn fused_epilogue(
+    conv: &Conv2d,
+    bn: &FrozenBatchNorm2d,
+    x: &Tensor<4>,
+    relu: bool,
+) -> Option<(usize, Epilogue)> {
+    let padding = match (bn.folded, &conv.bias) {
+        (false, None) => train_padding(conv, x)?,
+        _ => return None,
+    };
+    let (scale, shift) = bn.scale_shift();
+    let values = |t: Tensor<1>| t.into_data().convert::<f32>().try_into_vec::<f32>();
+    let (scale, shift) = (values(scale).ok()?, values(shift).ok()?);
+    Some((padding, Epilogue { scale, shift, relu }))
 }
 
 fn conv(cin: usize, cout: usize, k: usize, stride: usize, pad: usize, device: &Device) -> Conv2d {
@@ -246,10 +261,21 @@ impl ResNet18 {
         })
     }
 
+    /// conv1, bn1, ReLU and the max pool: as one op on the CPU while training
+    /// ([`crate::cpu::stem`]), as burn's ops otherwise.
+    fn stem(&self, x: Tensor<4>) -> Tensor<4> {
+        if let Some((_, epilogue)) = fused_epilogue(&self.conv1, &self.bn1, &x, true)
+            && let Some(y) = stem(&self.conv1, &self.maxpool, &x, epilogue)
+        {
+            return y;
+        }
+        let x = conv_bn(&self.conv1, &self.bn1, x, None, true);
+        self.maxpool.forward(x)
+    }
+
     /// `[B, 3, H, W]` (ImageNet-normalized) to layer4's `[B, 512, H/32, W/32]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let x = conv_bn(&self.conv1, &self.bn1, x, None, true);
-        let mut x = self.maxpool.forward(x);
+        let mut x = self.stem(x);
         for b in self
             .layer1
             .iter()

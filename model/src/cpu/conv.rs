@@ -79,10 +79,10 @@ const SCRATCH_KEEP: usize = 6;
 
 /// A scratch buffer of `len` floats whose values are unspecified (the previous user's):
 /// every caller writes all of it before reading.
-struct Scratch(Vec<f32>);
+pub(super) struct Scratch(Vec<f32>);
 
 impl Scratch {
-    fn take(len: usize) -> Self {
+    pub(super) fn take(len: usize) -> Self {
         let mut pool = SCRATCH.lock().unwrap_or_else(|e| e.into_inner());
         // The smallest kept buffer that holds `len`, else the largest (grown).
         let pick = (0..pool.len())
@@ -754,7 +754,7 @@ fn winograd_nchw(
 /// `dst[c][r] = src[r][c]` for a `rows x cols` row-major `src`, in parallel over 64 x 64 tiles.
 /// (By blocks of destination rows only, a map with 64 channels was one block: the NHWC-to-NCHW
 /// transposes around layer1's Winograd ran on one thread, 7.6 ms a call at 2 x 480x640.)
-fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
+pub(super) fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
     const BLOCK: usize = 64;
     assert!(src.len() >= rows * cols && dst.len() >= rows * cols);
     let (rb, cb) = (rows.div_ceil(BLOCK), cols.div_ceil(BLOCK));
@@ -774,15 +774,34 @@ fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
 }
 
 /// `dW^T[K, Cout] = Σ col · dY^T` on a large map, from im2col tiles ([`Geometry::col_tile`])
-/// rather than the whole matrix: the batch's tiles are cut into fixed runs, one per
-/// partial sum, each run's tiles added into its partial in order by single-threaded gemms
-/// reading dY in place (`dY^T[tile pixels, Cout]` is a strided view of the NCHW gradient), then
-/// the partials added in run order. The runs depend on the shapes only, so the bits are the
-/// same on every run.
+/// rather than the whole matrix, reading dY in place (`dY^T[tile pixels, Cout]` is a strided
+/// view of the NCHW gradient).
 fn weight_grad_tiled(g: &Geometry, x: &[f32], dy: &[f32], dst: &mut [f32]) {
-    let (k, cout, p, ow) = (g.k(), g.cout, g.pixels(), g.out_w);
+    let (cout, p, ow) = (g.cout, g.pixels(), g.out_w);
+    let (rows, _) = g.tile_rows();
+    weight_grad_tiles(g, x, rows, dst, |j, oys, _| {
+        Some((&dy[j * cout * p + oys.start * ow..], p))
+    });
+}
+
+/// [`weight_grad_tiled`]'s sum over tiles of `rows` output rows, each tile's `dY[Cout, tile
+/// pixels]` from `dy_tile(image, rows, buffer)`: a slice and its channel stride where it lies in
+/// place, or `None` once it is written into the task's buffer (`Cout x tile pixels`). The batch's tiles are cut into fixed runs, one per partial
+/// sum, each run's tiles added into its partial in order by single-threaded gemms, then the
+/// partials added in run order. The runs depend on the shapes only, so the bits are the same on
+/// every run.
+pub(super) fn weight_grad_tiles<'a, F>(
+    g: &Geometry,
+    x: &[f32],
+    rows: usize,
+    dst: &mut [f32],
+    dy_tile: F,
+) where
+    F: Fn(usize, std::ops::Range<usize>, &mut Vec<f32>) -> Option<(&'a [f32], usize)> + Sync,
+{
+    let (k, cout, ow) = (g.k(), g.cout, g.out_w);
     let phased = g.phases(x, 0..g.batch);
-    let (_, tiles) = g.tile_rows();
+    let tiles = g.out_h.div_ceil(rows);
     let total = g.batch * tiles;
     // Every run holds at least one tile, so each partial is written whole.
     let per = total.div_ceil(total.min(WEIGHT_GRAD_CHUNKS));
@@ -792,17 +811,22 @@ fn weight_grad_tiled(g: &Geometry, x: &[f32], dy: &[f32], dst: &mut [f32]) {
         .par_chunks_mut(k * cout)
         .enumerate()
         .for_each(|(run, part)| {
-            let mut col = Vec::new();
+            let (mut col, mut buf) = (Vec::new(), Vec::new());
             for (n, i) in (run * per..((run + 1) * per).min(total)).enumerate() {
                 let (j, t) = (i / tiles, i % tiles);
-                let oys = g.col_tile(&phased, j, t, &mut col);
+                let oys = t * rows..((t + 1) * rows).min(g.out_h);
+                g.col_rows(&phased, j, oys.clone(), &mut col);
                 let tn = oys.len() * ow;
+                let (dy, cs) = match dy_tile(j, oys, &mut buf) {
+                    Some(in_place) => in_place,
+                    None => (&buf[..], tn),
+                };
                 // dW^T[K, Cout] (+)= col[K, tn] · dY^T[tn, Cout]
                 gemm_slice(
                     [k, cout, tn],
                     (part, cout, n > 0),
                     (&col, 1, tn),
-                    (&dy[j * cout * p + oys.start * ow..], p, 1),
+                    (dy, cs, 1),
                     false,
                 );
             }
@@ -812,7 +836,7 @@ fn weight_grad_tiled(g: &Geometry, x: &[f32], dy: &[f32], dst: &mut [f32]) {
 
 /// `dst (+)= Σ partials`, the partials (`dst`-sized, back to back) added in order, in parallel
 /// over blocks of `dst`.
-fn add_partials(partials: &[f32], dst: &mut [f32], accumulate: bool) {
+pub(super) fn add_partials(partials: &[f32], dst: &mut [f32], accumulate: bool) {
     const BLOCK: usize = 4096;
     let len = dst.len();
     dst.par_chunks_mut(BLOCK).enumerate().for_each(|(b, d)| {
@@ -877,12 +901,12 @@ fn weight_grad_t(
 /// written and read by the gemm. The whole matrix went through memory twice: 45 MB per image at
 /// the stem. The unit tests use a small tile so that their maps take both paths.
 #[cfg(not(test))]
-const TILE_PIXELS: usize = 2048;
+pub(super) const TILE_PIXELS: usize = 2048;
 #[cfg(test)]
-const TILE_PIXELS: usize = 64;
+pub(super) const TILE_PIXELS: usize = 64;
 
 /// Input planes as im2col reads them ([`Geometry::phases`]): `[image][ci][phase][iy][wp]`.
-struct Phased<'a> {
+pub(super) struct Phased<'a> {
     data: std::borrow::Cow<'a, [f32]>,
     s: usize,
     wp: usize,
@@ -890,21 +914,21 @@ struct Phased<'a> {
 
 /// Shapes of one convolution.
 #[derive(Debug, Clone, Copy)]
-struct Geometry {
-    batch: usize,
-    cin: usize,
-    h: usize,
-    w: usize,
-    cout: usize,
-    kernel: usize,
-    stride: usize,
-    padding: usize,
-    out_h: usize,
-    out_w: usize,
+pub(super) struct Geometry {
+    pub(super) batch: usize,
+    pub(super) cin: usize,
+    pub(super) h: usize,
+    pub(super) w: usize,
+    pub(super) cout: usize,
+    pub(super) kernel: usize,
+    pub(super) stride: usize,
+    pub(super) padding: usize,
+    pub(super) out_h: usize,
+    pub(super) out_w: usize,
 }
 
 impl Geometry {
-    fn new(x: &FlexTensor, weight: &FlexTensor, stride: usize, padding: usize) -> Self {
+    pub(super) fn new(x: &FlexTensor, weight: &FlexTensor, stride: usize, padding: usize) -> Self {
         let xs = x.layout().shape();
         let ws = weight.layout().shape();
         let (batch, cin, h, w) = (xs[0], xs[1], xs[2], xs[3]);
@@ -935,16 +959,16 @@ impl Geometry {
             && self.h * self.w >= WINOGRAD_MIN_PIXELS
     }
 
-    fn k(&self) -> usize {
+    pub(super) fn k(&self) -> usize {
         self.cin * self.kernel * self.kernel
     }
 
     /// The direct convolution's FLOPs (torch's FlopCounter's count, also under Winograd).
-    fn flop(&self) -> u64 {
+    pub(super) fn flop(&self) -> u64 {
         2 * (self.batch * self.cout * self.pixels() * self.k()) as u64
     }
 
-    fn pixels(&self) -> usize {
+    pub(super) fn pixels(&self) -> usize {
         self.out_h * self.out_w
     }
 
@@ -987,7 +1011,7 @@ impl Geometry {
     /// for phase `r`), so that every run of a col row is one contiguous copy: the strided
     /// gather had made the stem's im2col (147 rows of 7x7/2 taps) cost as much as its gemm. A
     /// 1x1 kernel reads each input once, so it gathers directly.
-    fn phases<'a>(&self, x: &'a [f32], images: std::ops::Range<usize>) -> Phased<'a> {
+    pub(super) fn phases<'a>(&self, x: &'a [f32], images: std::ops::Range<usize>) -> Phased<'a> {
         let hw = self.h * self.w;
         let s = self.stride;
         let planes = &x[images.start * self.cin * hw..images.end * self.cin * hw];
@@ -1084,12 +1108,23 @@ impl Geometry {
     ) -> std::ops::Range<usize> {
         let (rows, _) = self.tile_rows();
         let oys = t * rows..((t + 1) * rows).min(self.out_h);
+        self.col_rows(phased, j, oys.clone(), col);
+        oys
+    }
+
+    /// Image `j`'s im2col over output rows `oys` (`K x oys.len()·Wo`), in `col`.
+    pub(super) fn col_rows(
+        &self,
+        phased: &Phased<'_>,
+        j: usize,
+        oys: std::ops::Range<usize>,
+        col: &mut Vec<f32>,
+    ) {
         let tn = oys.len() * self.out_w;
         col.resize(self.k() * tn, 0.0);
         for (r, dst) in col.chunks_exact_mut(tn).enumerate() {
             self.fill_col_row(phased, j, r, oys.clone(), dst);
         }
-        oys
     }
 
     /// Adds `dcol[K, N]` back into the input gradient's planes of `images`.
