@@ -42,6 +42,8 @@
 //!
 //! Only square convolutions without groups or dilation come here (all of ResNet-18's and the
 //! 1x1 input projection); the rest, and every other device, keep burn's `conv2d`.
+//! The stem's convolution goes with its max pool through `cpu::stem`, which builds on the
+//! tiles here.
 
 use burn::backend::TensorMetadata;
 use burn::backend::autodiff::NodeId;
@@ -786,10 +788,10 @@ fn weight_grad_tiled(g: &Geometry, x: &[f32], dy: &[f32], dst: &mut [f32]) {
 
 /// [`weight_grad_tiled`]'s sum over tiles of `rows` output rows, each tile's `dY[Cout, tile
 /// pixels]` from `dy_tile(image, rows, buffer)`: a slice and its channel stride where it lies in
-/// place, or `None` once it is written into the task's buffer (`Cout x tile pixels`). The batch's tiles are cut into fixed runs, one per partial
-/// sum, each run's tiles added into its partial in order by single-threaded gemms, then the
-/// partials added in run order. The runs depend on the shapes only, so the bits are the same on
-/// every run.
+/// place, or `None` once it is written into the task's buffer (`Cout x tile pixels`). The
+/// batch's tiles are cut into fixed runs, one per partial sum, each run's tiles added into its
+/// partial in order by single-threaded gemms, then the partials added in run order. The runs
+/// depend on the shapes only, so the bits are the same on every run.
 pub(super) fn weight_grad_tiles<'a, F>(
     g: &Geometry,
     x: &[f32],
@@ -836,7 +838,7 @@ pub(super) fn weight_grad_tiles<'a, F>(
 
 /// `dst (+)= Σ partials`, the partials (`dst`-sized, back to back) added in order, in parallel
 /// over blocks of `dst`.
-pub(super) fn add_partials(partials: &[f32], dst: &mut [f32], accumulate: bool) {
+fn add_partials(partials: &[f32], dst: &mut [f32], accumulate: bool) {
     const BLOCK: usize = 4096;
     let len = dst.len();
     dst.par_chunks_mut(BLOCK).enumerate().for_each(|(b, d)| {
@@ -901,9 +903,9 @@ fn weight_grad_t(
 /// written and read by the gemm. The whole matrix went through memory twice: 45 MB per image at
 /// the stem. The unit tests use a small tile so that their maps take both paths.
 #[cfg(not(test))]
-pub(super) const TILE_PIXELS: usize = 2048;
+const TILE_PIXELS: usize = 2048;
 #[cfg(test)]
-pub(super) const TILE_PIXELS: usize = 64;
+const TILE_PIXELS: usize = 64;
 
 /// Input planes as im2col reads them ([`Geometry::phases`]): `[image][ci][phase][iy][wp]`.
 pub(super) struct Phased<'a> {
@@ -1093,7 +1095,7 @@ impl Geometry {
     }
 
     /// Output rows per im2col tile, and tiles per image.
-    fn tile_rows(&self) -> (usize, usize) {
+    pub(super) fn tile_rows(&self) -> (usize, usize) {
         let rows = (TILE_PIXELS / self.out_w).max(1);
         (rows, self.out_h.div_ceil(rows))
     }

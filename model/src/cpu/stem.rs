@@ -34,8 +34,7 @@ use rayon::prelude::*;
 
 use super::base::{SharedOut, f32s, tensor};
 use super::conv::{
-    Epilogue, Geometry, Scratch, TILE_PIXELS, TrainConv, train_padding, transpose,
-    weight_grad_tiles,
+    Epilogue, Geometry, Scratch, TrainConv, train_padding, transpose, weight_grad_tiles,
 };
 use super::gemm::{Parallelism, gemm_call};
 use super::profile::{self, Group};
@@ -110,12 +109,6 @@ pub trait TrainStem: Backend {
 /// The pooled map's size along an axis of `len` convolution outputs (3 wide, stride 2, padding 1).
 fn pooled_len(len: usize) -> usize {
     (len - 1) / 2 + 1
-}
-
-/// Convolution output rows per backward tile: [`TILE_PIXELS`]' worth, even, so that a tile
-/// starts where a pooled row's window does (`2·py - 1` is the row before).
-fn tile_rows(g: &Geometry) -> usize {
-    ((TILE_PIXELS / g.out_w) & !1).max(2)
 }
 
 /// The window rows (or columns) `2·p - 1 ..= 2·p + 1` inside `0..len`, as the window's first
@@ -262,7 +255,7 @@ fn stem_forward(
     let (xs, w) = (f32s(x), f32s(weight));
     let (hp, wp) = (pooled_len(g.out_h), pooled_len(g.out_w));
     let (k, cout, ow) = (g.k(), g.cout, g.out_w);
-    let band = (tile_rows(&g) / 2).max(1);
+    let band = (g.tile_rows().0 / 2).max(1);
     let bands = hp.div_ceil(band);
     let phased = g.phases(&xs, 0..g.batch);
     let plane = hp * wp;
@@ -348,7 +341,7 @@ fn conv_grad_rows(
                 }
                 let v = pooled[at];
                 if v.is_nan() || v > 0.0 {
-                    let ix = 2 * px + p % 3 - 1;
+                    let ix = (2 * px + p % 3).wrapping_sub(1);
                     let e = &mut d[(iy - rows.start) * ow + ix];
                     *e += grad[at];
                 }
@@ -391,7 +384,7 @@ impl TrainStem for Flex {
         let saved = (&pooled[..], &positions[..], &grad[..]);
         let ow = g.out_w;
         let mut dw_t = Scratch::take(g.k() * g.cout);
-        weight_grad_tiles(&g, &xs, tile_rows(&g), &mut dw_t, |j, rows, buf| {
+        weight_grad_tiles(&g, &xs, g.tile_rows().0, &mut dw_t, |j, rows, buf| {
             let tn = rows.len() * ow;
             buf.resize(g.cout * tn, 0.0);
             conv_grad_rows(&g, saved, &scale, j, rows, buf);
