@@ -81,10 +81,10 @@ const SCRATCH_KEEP: usize = 6;
 
 /// A scratch buffer of `len` floats whose values are unspecified (the previous user's):
 /// every caller writes all of it before reading.
-pub(super) struct Scratch(Vec<f32>);
+struct Scratch(Vec<f32>);
 
 impl Scratch {
-    pub(super) fn take(len: usize) -> Self {
+    fn take(len: usize) -> Self {
         let mut pool = SCRATCH.lock().unwrap_or_else(|e| e.into_inner());
         // The smallest kept buffer that holds `len`, else the largest (grown).
         let pick = (0..pool.len())
@@ -460,13 +460,10 @@ impl TrainConv for Flex {
         // 14.7 ms against 3.4, layer1 12.3 against 2.8). With 256 and 512 channels the
         // orientations run alike, the split is slower, and the transpose back costs more than
         // it saves. Large maps take the tiles of [`weight_grad_tiled`].
-        let mut dw = vec![0f32; g.cout * g.k()];
         if g.tiled() {
-            let mut dw_t = Scratch::take(g.k() * g.cout);
-            weight_grad_tiled(&g, &x, &dy, &mut dw_t);
-            transpose(&dw_t, g.k(), g.cout, &mut dw);
-            return tensor(dw, [g.cout, g.cin, g.kernel, g.kernel]);
+            return weight_grad_tiled(&g, &x, &dy);
         }
+        let mut dw = vec![0f32; g.cout * g.k()];
         let transposed = g.cout <= 128;
         let mut dw_t = Scratch::take(if transposed { g.k() * g.cout } else { 0 });
         for (i, images) in g.groups().enumerate() {
@@ -756,7 +753,7 @@ fn winograd_nchw(
 /// `dst[c][r] = src[r][c]` for a `rows x cols` row-major `src`, in parallel over 64 x 64 tiles.
 /// (By blocks of destination rows only, a map with 64 channels was one block: the NHWC-to-NCHW
 /// transposes around layer1's Winograd ran on one thread, 7.6 ms a call at 2 x 480x640.)
-pub(super) fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
+fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
     const BLOCK: usize = 64;
     assert!(src.len() >= rows * cols && dst.len() >= rows * cols);
     let (rb, cb) = (rows.div_ceil(BLOCK), cols.div_ceil(BLOCK));
@@ -778,27 +775,28 @@ pub(super) fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) 
 /// `dW^T[K, Cout] = Σ col · dY^T` on a large map, from im2col tiles ([`Geometry::col_tile`])
 /// rather than the whole matrix, reading dY in place (`dY^T[tile pixels, Cout]` is a strided
 /// view of the NCHW gradient).
-fn weight_grad_tiled(g: &Geometry, x: &[f32], dy: &[f32], dst: &mut [f32]) {
+fn weight_grad_tiled(g: &Geometry, x: &[f32], dy: &[f32]) -> FlexTensor {
     let (cout, p, ow) = (g.cout, g.pixels(), g.out_w);
     let (rows, _) = g.tile_rows();
-    weight_grad_tiles(g, x, rows, dst, |j, oys, _| {
+    weight_grad_tiles(g, x, rows, |j, oys, _| {
         Some((&dy[j * cout * p + oys.start * ow..], p))
-    });
+    })
 }
 
 /// [`weight_grad_tiled`]'s sum over tiles of `rows` output rows, each tile's `dY[Cout, tile
 /// pixels]` from `dy_tile(image, rows, buffer)`: a slice and its channel stride where it lies in
-/// place, or `None` once it is written into the task's buffer (`Cout x tile pixels`). The
-/// batch's tiles are cut into fixed runs, one per partial sum, each run's tiles added into its
-/// partial in order by single-threaded gemms, then the partials added in run order. The runs
-/// depend on the shapes only, so the bits are the same on every run.
+/// place, or `None` once it is written into the task's buffer (`Cout x tile pixels`); the
+/// weight gradient `[Cout, Cin, k, k]`. The batch's tiles are cut into fixed runs, one per
+/// partial sum, each run's tiles added into its partial in order by single-threaded gemms, then
+/// the partials added in run order. The runs depend on the shapes only, so the bits are the same
+/// on every run.
 pub(super) fn weight_grad_tiles<'a, F>(
     g: &Geometry,
     x: &[f32],
     rows: usize,
-    dst: &mut [f32],
     dy_tile: F,
-) where
+) -> FlexTensor
+where
     F: Fn(usize, std::ops::Range<usize>, &mut Vec<f32>) -> Option<(&'a [f32], usize)> + Sync,
 {
     let (k, cout, ow) = (g.k(), g.cout, g.out_w);
@@ -833,7 +831,11 @@ pub(super) fn weight_grad_tiles<'a, F>(
                 );
             }
         });
-    add_partials(&partials, dst, false);
+    let mut dw_t = Scratch::take(k * cout);
+    add_partials(&partials, &mut dw_t, false);
+    let mut dw = vec![0f32; cout * k];
+    transpose(&dw_t, k, cout, &mut dw);
+    tensor(dw, [cout, g.cin, g.kernel, g.kernel])
 }
 
 /// `dst (+)= Σ partials`, the partials (`dst`-sized, back to back) added in order, in parallel
@@ -919,12 +921,12 @@ pub(super) struct Phased<'a> {
 pub(super) struct Geometry {
     pub(super) batch: usize,
     pub(super) cin: usize,
-    pub(super) h: usize,
-    pub(super) w: usize,
+    h: usize,
+    w: usize,
     pub(super) cout: usize,
     pub(super) kernel: usize,
-    pub(super) stride: usize,
-    pub(super) padding: usize,
+    stride: usize,
+    padding: usize,
     pub(super) out_h: usize,
     pub(super) out_w: usize,
 }

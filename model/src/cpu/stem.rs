@@ -33,9 +33,7 @@ use burn::tensor::Tensor;
 use rayon::prelude::*;
 
 use super::base::{SharedOut, f32s, tensor};
-use super::conv::{
-    Epilogue, Geometry, Scratch, TrainConv, train_padding, transpose, weight_grad_tiles,
-};
+use super::conv::{Epilogue, Geometry, TrainConv, train_padding, weight_grad_tiles};
 use super::gemm::{Parallelism, gemm_call};
 use super::profile::{self, Group};
 
@@ -382,17 +380,11 @@ impl TrainStem for Flex {
         let (xs, pooled, positions, grad) =
             (f32s(&x), f32s(&pooled), f32s(&positions), f32s(&grad));
         let saved = (&pooled[..], &positions[..], &grad[..]);
-        let ow = g.out_w;
-        let mut dw_t = Scratch::take(g.k() * g.cout);
-        weight_grad_tiles(&g, &xs, g.tile_rows().0, &mut dw_t, |j, rows, buf| {
-            let tn = rows.len() * ow;
-            buf.resize(g.cout * tn, 0.0);
+        weight_grad_tiles(&g, &xs, g.tile_rows().0, |j, rows, buf| {
+            buf.resize(g.cout * rows.len() * g.out_w, 0.0);
             conv_grad_rows(&g, saved, &scale, j, rows, buf);
             None
-        });
-        let mut dw = vec![0f32; g.cout * g.k()];
-        transpose(&dw_t, g.k(), g.cout, &mut dw);
-        tensor(dw, [g.cout, g.cin, g.kernel, g.kernel])
+        })
     }
 
     fn act_stem_conv_grad(
@@ -479,6 +471,15 @@ impl<B: Backend + TrainStem + TrainConv, C: CheckpointStrategy> TrainStem for Au
         padding: usize,
     ) -> (FloatTensor<Self>, FloatTensor<Self>) {
         let scale = epilogue.scale.clone();
+        let forward = |x: FloatTensor<Self>, weight: FloatTensor<Self>| {
+            B::act_stem(
+                x.into_primitive(),
+                weight.into_primitive(),
+                epilogue,
+                stride,
+                padding,
+            )
+        };
         match StemBackward
             .prepare::<C>([x.node(), weight.node()])
             .compute_bound()
@@ -487,18 +488,13 @@ impl<B: Backend + TrainStem + TrainConv, C: CheckpointStrategy> TrainStem for Au
             OpsKind::Tracked(mut prep) => {
                 let x_state = prep.checkpoint(&x);
                 let weight_state = prep.checkpoint(&weight);
-                let (pooled, positions) = B::act_stem(
-                    x.into_primitive(),
-                    weight.into_primitive(),
-                    epilogue,
-                    stride,
-                    padding,
-                );
+                let (pooled, positions) = forward(x, weight);
+                let saved = (pooled.clone(), positions.clone());
                 let state = (
                     x_state,
                     weight_state,
-                    pooled.clone(),
-                    positions.clone(),
+                    saved.0,
+                    saved.1,
                     scale,
                     stride,
                     padding,
@@ -509,13 +505,7 @@ impl<B: Backend + TrainStem + TrainConv, C: CheckpointStrategy> TrainStem for Au
                 )
             }
             OpsKind::UnTracked(prep) => {
-                let (pooled, positions) = B::act_stem(
-                    x.into_primitive(),
-                    weight.into_primitive(),
-                    epilogue,
-                    stride,
-                    padding,
-                );
+                let (pooled, positions) = forward(x, weight);
                 (prep.finish(pooled), FloatTensor::<Self>::new(positions))
             }
         }
