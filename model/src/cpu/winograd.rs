@@ -16,9 +16,10 @@
 use rayon::prelude::*;
 
 use super::base::SharedOut;
-use super::gemm::gemm_into;
+use super::gemm::{Parallelism, gemm_into, gemm_slivers, slivers_run};
 #[cfg(target_arch = "x86_64")]
 use super::isa::{Isa, isa};
+use super::sgemm::NR;
 
 /// Channels per step of the transforms: fixed-size arrays the compiler vectorizes. Both
 /// channel counts must be multiples of it ([`supports`]).
@@ -209,36 +210,52 @@ pub enum Tile {
     F4,
 }
 
-/// A 3x3 convolution's weights transformed for one tile size: `[N²][cin][cout]`.
+/// A 3x3 convolution's weights transformed for one tile size: per point a `cin x cout` matrix,
+/// row-major (`[N²][cin][cout]`), or where our AVX2 kernel runs ([`slivers_run`]) in its
+/// 16-column slivers of all `cin` steps (`[N²][cout / 16][cin][16]`), which it reads as they
+/// lie: the blocks' products are a few dozen tiles each, and packing the point's weights again
+/// for every block (as row-major weights need) is then a large part of the work.
 #[derive(Debug, Clone)]
 pub struct Weights {
     tile: Tile,
     cin: usize,
     cout: usize,
+    slivers: bool,
     u: Vec<f32>,
 }
 
 impl Weights {
     /// `w`: the convolution's weights, `[cout][cin][3][3]`.
     pub fn new(w: &[f32], cin: usize, cout: usize, tile: Tile) -> Self {
+        let slivers = slivers_run();
         let u = match tile {
-            Tile::F2 => transform_weights::<2, 4, F2>(w, cin, cout),
-            Tile::F4 => transform_weights::<4, 6, F4>(w, cin, cout),
+            Tile::F2 => transform_weights::<2, 4, F2>(w, cin, cout, slivers),
+            Tile::F4 => transform_weights::<4, 6, F4>(w, cin, cout, slivers),
         };
-        Self { tile, cin, cout, u }
+        Self {
+            tile,
+            cin,
+            cout,
+            slivers,
+            u,
+        }
     }
 }
 
-/// `U = G g Gt` for every channel pair, as `[N²][cin][cout]`. Training transforms the weights
-/// at every step, so this is one parallel pass: a task takes [`LANES`] output channels, reads
-/// their kernels in order and writes runs of `LANES` floats (one cache line) per point and input
-/// channel. (Tasks by input channel, through a `[cin][N²][cout]` buffer and a second pass, read
-/// each kernel row `cin · 9` floats from the last: 15 ms a step for layer4's 512x512 at F(2x2).)
+/// `U = G g Gt` for every channel pair, as `[N²][cin][cout]` or, with `slivers`, as
+/// `[N²][cout / 16][cin][16]` ([`Weights`]). Training transforms the weights at every step, so
+/// this is one parallel pass: a task takes [`LANES`] output channels, reads their kernels in
+/// order and writes runs of `LANES` floats (one cache line) per point and input channel: a row
+/// of the task's sliver. (Tasks by input channel, through a `[cin][N²][cout]` buffer and a
+/// second pass, read each kernel row `cin · 9` floats from the last: 15 ms a step for layer4's
+/// 512x512 at F(2x2).)
 fn transform_weights<const M: usize, const N: usize, T: Transform<M, N>>(
     w: &[f32],
     cin: usize,
     cout: usize,
+    slivers: bool,
 ) -> Vec<f32> {
+    const { assert!(LANES == NR) };
     let points = N * N;
     let mut u = vec![0f32; points * cin * cout];
     let out = SharedOut(u.as_mut_ptr());
@@ -259,9 +276,14 @@ fn transform_weights<const M: usize, const N: usize, T: Transform<M, N>>(
                 }
             }
             for (p, r) in run.iter().enumerate().take(points) {
-                let at = (p * cin + ci) * cout + cos.start;
-                // SAFETY: this task alone writes columns `cos` of u's rows; `at + cos.len()` ends
-                // inside row `(p, ci)` of u (points · cin rows of cout floats).
+                let at = if slivers {
+                    p * cin * cout + (block * cin + ci) * LANES
+                } else {
+                    (p * cin + ci) * cout + cos.start
+                };
+                // SAFETY: this task alone writes columns `cos` of u's rows (row-major: in row
+                // `(p, ci)` of points · cin rows of cout floats; in slivers: row `ci` of point
+                // p's sliver `block`, cout being whole slivers), inside u.
                 unsafe {
                     std::ptr::copy_nonoverlapping(r.as_ptr(), { out }.0.add(at), cos.len());
                 }
@@ -384,14 +406,16 @@ impl Conv<'_> {
             // cout floats from t * points * cout + p * cout: inside m, apart from every other
             // point's.
             unsafe {
-                gemm_into(
-                    [tiles, cout, cin],
+                let (dst, lhs) = (
                     ({ m }.0.add(p * cout), points * cout),
-                    false,
                     (&v[p * cin..], 1, points * cin),
-                    (&self.weights.u[p * cin * cout..][..cin * cout], 1, cout),
-                    false,
                 );
+                let u = &self.weights.u[p * cin * cout..][..cin * cout];
+                if self.weights.slivers {
+                    gemm_slivers(tiles, dst, false, lhs, (u, [cin, cout]), Parallelism::None);
+                } else {
+                    gemm_into([tiles, cout, cin], dst, false, lhs, (u, 1, cout), false);
+                }
             }
         };
         let output = |m: &[f32], r: usize, d: &mut [f32]| {
