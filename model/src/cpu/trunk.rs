@@ -303,10 +303,12 @@ impl PackedConv {
         let mut out = vec![0f32; rows * n];
         let threads = rayon::current_num_threads().max(1);
         let tile = (TILE_FLOATS / kdim).clamp(16, 1024);
-        // Enough tiles to keep every thread busy; where a map is too small for that, one tile
-        // and the gemm crate splits the columns across the threads instead.
+        // Enough tiles to keep every thread busy. Where a map is too small for that, or has
+        // fewer pixels than output channels (the weights are then the larger operand, and each
+        // tile would read all of them again: layer3 at 96x128, 48 pixels against 2.4 MB of
+        // weights), one tile, its columns split across the threads.
         let tile = tile.min(rows.div_ceil(2 * threads)).max(16);
-        let split_columns = rows <= tile;
+        let split_columns = rows <= tile || rows <= n;
         let run_tile = |(t, dst): (usize, &mut [f32]), col: &mut Vec<f32>| {
             let start = t * tile;
             let m = dst.len() / n;
