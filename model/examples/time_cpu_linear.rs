@@ -1,9 +1,11 @@
-//! Times the streamed few-row linear (`act_model::cpu::streamed`) at the encoder's shapes: 3 rows
-//! (state-only) and 14 (one 96x128 camera), through one layer over and over (its weights in
-//! cache) and through 40 distinct layers in turn (262 MB, read from memory as at inference),
-//! best of 5, all cores.
+//! Times the inference linear (`act_model::cpu::streamed`: streamed up to 16 rows, our kernel on
+//! the packed weights above) at the feed-forward's shapes, by default the encoder's 3 rows
+//! (state-only) and 14 (one 96x128 camera); other row counts as arguments (the decoder's 100,
+//! the encoder's 302 at 480x640). Through one layer over and over (its weights in cache) and
+//! through 40 distinct layers in turn (262 MB, read from memory as at inference), best of 5,
+//! all cores.
 //!
-//!     cargo run -p act-model --example time_cpu_linear
+//!     cargo run -p act-model --example time_cpu_linear -- [ROWS ...]
 
 use std::time::Instant;
 
@@ -13,6 +15,13 @@ use burn::tensor::{Device, Distribution, Tensor};
 
 fn main() {
     let device = Device::flex();
+    let mut row_counts: Vec<usize> = std::env::args()
+        .skip(1)
+        .filter_map(|a| a.parse().ok())
+        .collect();
+    if row_counts.is_empty() {
+        row_counts = vec![3, 14];
+    }
     for (k, n) in [(512, 3200), (3200, 512)] {
         let layers: Vec<_> = (0..40)
             .map(|_| {
@@ -21,7 +30,7 @@ fn main() {
                 (l, p)
             })
             .collect();
-        for rows in [3, 14] {
+        for &rows in &row_counts {
             let x = Tensor::<3>::random([1, rows, k], Distribution::Normal(0.0, 1.0), &device);
             let mut best = [f64::MAX; 2];
             for _ in 0..5 {
@@ -36,12 +45,15 @@ fn main() {
                 }
             }
             let gbs = |s: f64| (k * n * 4) as f64 / s / 1e9;
+            let gflops = |s: f64| (2 * rows * k * n) as f64 / s / 1e9;
             println!(
-                "{rows} x {k} x {n}: one layer {:.3} ms ({:.1} GB/s of weights), 40 layers {:.3} ms each ({:.1} GB/s)",
+                "{rows} x {k} x {n}: one layer {:.3} ms ({:.1} GB/s of weights, {:.0} GFLOP/s), 40 layers {:.3} ms each ({:.1} GB/s, {:.0} GFLOP/s)",
                 best[0] * 1e3,
                 gbs(best[0]),
+                gflops(best[0]),
                 best[1] * 1e3,
-                gbs(best[1])
+                gbs(best[1]),
+                gflops(best[1])
             );
         }
     }
