@@ -471,13 +471,24 @@ impl Conv<'_> {
                 }
             }
         }
+        // Plain loops into arrays the compiler keeps in registers and on the stack: built by
+        // `std::array::from_fn`, the arrays went through calls to memcpy at AVX2 (a fifth of
+        // layer1's time), and a zeroed array filled in per step had been a memset.
+        let mut r = [[[0f32; LANES]; N]; N];
         for c0 in (0..cin).step_by(LANES) {
-            // (from_fn, not a zeroed array filled in: that was a memset per step.)
-            let r: [[Lanes; N]; N] =
-                std::array::from_fn(|i| T::input(&std::array::from_fn(|j| load(d[i][j], c0))));
+            for (ri, di) in r.iter_mut().zip(&d) {
+                let mut row = [[0f32; LANES]; N];
+                for (v, dj) in row.iter_mut().zip(di) {
+                    *v = load(dj, c0);
+                }
+                *ri = T::input(&row);
+            }
             for k in 0..N {
-                let col = T::input(&std::array::from_fn(|i| r[i][k]));
-                for (i, c) in col.iter().enumerate() {
+                let mut col = [[0f32; LANES]; N];
+                for (v, ri) in col.iter_mut().zip(&r) {
+                    *v = ri[k];
+                }
+                for (i, c) in T::input(&col).iter().enumerate() {
                     vt[(i * N + k) * cin + c0..][..LANES].copy_from_slice(c);
                 }
             }
@@ -497,18 +508,24 @@ impl Conv<'_> {
     ) {
         let (w, cout) = (self.w, self.cout);
         let rows = dst.len() / (w * cout);
+        // Plain loops, as in `input_tile`.
+        let mut r = [[[0f32; LANES]; M]; N];
         for c0 in (0..cout).step_by(LANES) {
-            let r: [[Lanes; M]; N] = std::array::from_fn(|i| {
-                T::output(&std::array::from_fn(|j| {
-                    load(&mt[(i * N + j) * cout..], c0)
-                }))
-            });
+            for (i, ri) in r.iter_mut().enumerate() {
+                let mut row = [[0f32; LANES]; N];
+                for (j, v) in row.iter_mut().enumerate() {
+                    *v = load(&mt[(i * N + j) * cout..], c0);
+                }
+                *ri = T::output(&row);
+            }
             let bias = load(self.bias, c0);
-            // Column b of the row transforms (r is indexed across its rows, hence the range).
-            #[allow(clippy::needless_range_loop)]
             for b in 0..M.min(w - M * tx) {
                 let ox = M * tx + b;
-                let col = T::output(&std::array::from_fn(|i| r[i][b]));
+                let mut col = [[0f32; LANES]; N];
+                for (v, ri) in col.iter_mut().zip(&r) {
+                    *v = ri[b];
+                }
+                let col = T::output(&col);
                 for (a, y) in col.iter().enumerate().take(rows) {
                     let at = (a * w + ox) * cout + c0;
                     let mut o = lanes(|q| y[q] + bias[q]);
