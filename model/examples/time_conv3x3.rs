@@ -47,6 +47,7 @@ fn main() -> anyhow::Result<()> {
         for tile in [Tile::F4, Tile::F4] {
             let u = Weights::new(&weight, c, c, tile);
             let run = Conv {
+                images: 1,
                 h,
                 w,
                 cin: c,

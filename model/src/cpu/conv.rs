@@ -63,7 +63,7 @@ use rayon::prelude::*;
 use super::base::{SharedOut, f32s, in_place, tensor};
 use super::gemm::{Parallelism, gemm_call, gemm_slice};
 use super::profile::{self, Group};
-use super::winograd::{self, WINOGRAD_MIN_PIXELS, winograd_tile};
+use super::winograd::{self, winograd_tile};
 
 /// At most this many floats of im2col matrix per gemm group (64 MB); a group has at least one
 /// image. The unit tests use a small bound so that they see groups of one and of several images.
@@ -718,7 +718,7 @@ fn flip_kernel(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
 }
 
 /// A 3x3 stride-1 pad-1 convolution of NCHW `x` with `w` (`[cout][cin][3][3]`) by
-/// [`winograd`], image by image through NHWC.
+/// [`winograd`] through NHWC, as many images a run as [`winograd::images_per_run`] allows.
 fn winograd_nchw(
     x: &[f32],
     w: &[f32],
@@ -729,23 +729,41 @@ fn winograd_nchw(
     width: usize,
 ) -> Vec<f32> {
     let hw = h * width;
-    let weights = winograd::Weights::new(w, cin, cout, winograd_tile(cout));
+    let tile = winograd_tile(cout);
+    let weights = winograd::Weights::new(w, cin, cout, tile);
     let bias = vec![0f32; cout];
-    let conv = winograd::Conv {
-        h,
-        w: width,
-        cin,
-        cout,
-        weights: &weights,
-        bias: &bias,
-        relu: false,
-    };
+    let group = winograd::images_per_run(tile, h, width, cin, cout).min(batch);
     let mut y = vec![0f32; batch * cout * hw];
-    let (mut x_hwc, mut y_hwc) = (vec![0f32; hw * cin], vec![0f32; hw * cout]);
-    for (b, y_b) in y.chunks_exact_mut(cout * hw).enumerate() {
-        transpose(&x[b * cin * hw..][..cin * hw], cin, hw, &mut x_hwc);
-        conv.run(&x_hwc, None, &mut y_hwc);
-        transpose(&y_hwc, hw, cout, y_b);
+    let (mut x_hwc, mut y_hwc) = (vec![0f32; group * hw * cin], vec![0f32; group * hw * cout]);
+    for (g, y_g) in y.chunks_mut(group * cout * hw).enumerate() {
+        let images = y_g.len() / (cout * hw);
+        for i in 0..images {
+            let b = g * group + i;
+            transpose(
+                &x[b * cin * hw..][..cin * hw],
+                cin,
+                hw,
+                &mut x_hwc[i * hw * cin..],
+            );
+        }
+        let conv = winograd::Conv {
+            images,
+            h,
+            w: width,
+            cin,
+            cout,
+            weights: &weights,
+            bias: &bias,
+            relu: false,
+        };
+        conv.run(
+            &x_hwc[..images * hw * cin],
+            None,
+            &mut y_hwc[..images * hw * cout],
+        );
+        for (i, y_b) in y_g.chunks_exact_mut(cout * hw).enumerate() {
+            transpose(&y_hwc[i * hw * cout..][..hw * cout], hw, cout, y_b);
+        }
     }
     y
 }
@@ -960,7 +978,7 @@ impl Geometry {
             && self.stride == 1
             && self.padding == 1
             && winograd::supports(self.cin, self.cout)
-            && self.h * self.w >= WINOGRAD_MIN_PIXELS
+            && winograd::takes(self.batch, self.h, self.w)
     }
 
     pub(super) fn k(&self) -> usize {
@@ -1220,9 +1238,12 @@ mod tests {
             (4, 7, 3, 2, 1, [2, 10, 13]),
             (6, 5, 1, 2, 0, [2, 9, 8]),
             (16, 12, 3, 1, 1, [3, 12, 14]),
-            // Winograd (16-channel multiples, at least WINOGRAD_MIN_PIXELS): F(4x4) and F(2x2).
+            // Winograd (16-channel multiples, maps `winograd::takes`): F(4x4) and F(2x2), and
+            // three images of 11 rows in one run (Winograd only as a batch; each image's last
+            // tile row overhangs it, where the next image's rows must read as padding).
             (16, 32, 3, 1, 1, [2, 17, 19]),
             (32, 512, 3, 1, 1, [2, 16, 17]),
+            (16, 32, 3, 1, 1, [3, 11, 13]),
             // The input projection: 1x1 with a bias.
             (8, 6, 1, 1, 0, [2, 3, 4]),
         ] {
@@ -1244,7 +1265,7 @@ mod tests {
             let y_burn = conv.forward(x2.clone());
             let what = format!("{cin}->{cout} k{k} s{stride} p{pad} {b}x{h}x{w}");
             // Winograd's transforms add fp32 rounding (F(4x4)'s coefficients reach 8 and 1/24).
-            let winograd = k == 3 && stride == 1 && h * w >= WINOGRAD_MIN_PIXELS && cin % 16 == 0;
+            let winograd = k == 3 && stride == 1 && winograd::takes(b, h, w) && cin % 16 == 0;
             let tol = if winograd { 1e-4 } else { 1e-5 };
             assert_eq!(y_ours.dims(), y_burn.dims(), "{what}");
             // A weighted sum, so each output element has its own gradient.

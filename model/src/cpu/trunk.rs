@@ -20,7 +20,7 @@ use rayon::prelude::*;
 use super::gemm::{Parallelism, gemm_packed};
 use super::profile::{self, Group};
 use super::streamed::{Panels, STREAM_MAX_ROWS};
-use super::winograd::{self, WINOGRAD_MIN_PIXELS, winograd_tile};
+use super::winograd::{self, winograd_tile};
 use crate::ModelError;
 
 /// An NHWC feature map: `n` images of `h x w` pixels with `c` channels, channels innermost.
@@ -157,7 +157,7 @@ impl PackedConv {
     fn forward(&self, x: &FeatureMap, residual: Option<&FeatureMap>, relu: bool) -> FeatureMap {
         let _span = profile::span(Group::Convolution, self.flop(x));
         match &self.winograd {
-            Some(u) if x.h * x.w >= WINOGRAD_MIN_PIXELS => {
+            Some(u) if winograd::takes(x.n, x.h, x.w) => {
                 self.forward_winograd(u, x, residual, relu)
             }
             _ => self.forward_im2col(x, residual, relu),
@@ -165,7 +165,7 @@ impl PackedConv {
     }
 
     /// The 3x3 stride-1 convolution by Winograd (the tile size its weights were transformed
-    /// for), image by image.
+    /// for), all images in one run.
     fn forward_winograd(
         &self,
         u: &winograd::Weights,
@@ -174,6 +174,7 @@ impl PackedConv {
         relu: bool,
     ) -> FeatureMap {
         let conv = winograd::Conv {
+            images: x.n,
             h: x.h,
             w: x.w,
             cin: self.cin,
@@ -182,12 +183,8 @@ impl PackedConv {
             bias: &self.bias,
             relu,
         };
-        let (img_in, img_out) = (x.h * x.w * self.cin, x.h * x.w * self.cout);
-        let mut out = vec![0f32; x.n * img_out];
-        for (i, dst) in out.chunks_exact_mut(img_out).enumerate() {
-            let res = residual.map(|r| &r.data[i * img_out..(i + 1) * img_out]);
-            conv.run(&x.data[i * img_in..(i + 1) * img_in], res, dst);
-        }
+        let mut out = vec![0f32; x.n * x.h * x.w * self.cout];
+        conv.run(&x.data, residual.map(|r| &r.data[..]), &mut out);
         FeatureMap {
             n: x.n,
             h: x.h,

@@ -47,9 +47,16 @@ pub fn supports(cin: usize, cout: usize) -> bool {
     cin.is_multiple_of(LANES) && cout.is_multiple_of(LANES)
 }
 
-/// Maps of at least this many pixels per image take the Winograd path (on smaller ones, im2col
-/// measured as fast or faster).
-pub(crate) const WINOGRAD_MIN_PIXELS: usize = 256;
+/// Whether `images` maps of `h x w` pixels take the Winograd path: at least 256 pixels in all
+/// and 128 per image. On fewer im2col measured as fast or faster: one image of 12x16 (layer2 at
+/// 96x128 at inference) and the 6x8 and 3x4 maps of layer3 and layer4 at 96x128 even at batch
+/// 8, where F(4x4)'s tiles overhang the map by a quarter and the transformed weights are larger
+/// than the products (training's input gradient of layer3 at batch 8: 3.8-4.4 ms by im2col,
+/// 6.1-6.3 by Winograd). Eight images of 12x16 in one run measured faster than im2col (layer2's
+/// forward and input gradient at batch 8, 96x128: 4.5-5.2 ms to 2.8-3.1 each).
+pub(crate) fn takes(images: usize, h: usize, w: usize) -> bool {
+    images * h * w >= 256 && h * w >= 128
+}
 
 /// F(4x4, 3x3), but F(2x2, 3x3) on layer4 (512 channels): there the two measured about as fast
 /// (`cargo run -p act-model --example time_conv3x3`), and F(2x2, 3x3)'s transformed weights are
@@ -293,8 +300,29 @@ fn transform_weights<const M: usize, const N: usize, T: Transform<M, N>>(
     u
 }
 
-/// One NHWC image in, one out: shapes and the epilogue.
+/// The floats one run's buffers may take where it keeps them for the whole map (the deep
+/// layers, whose products are split by point): 32 MiB, about three of layer3's 480x640
+/// images at batch 8.
+const RUN_FLOATS: usize = 1024 * 1024;
+
+/// How many `h x w` images one [`Conv`] run should take at most: as many as keep a run's
+/// buffers within [`RUN_FLOATS`], at least one.
+pub fn images_per_run(tile: Tile, h: usize, w: usize, cin: usize, cout: usize) -> usize {
+    let (m, n) = match tile {
+        Tile::F2 => (2, 4),
+        Tile::F4 => (4, 6),
+    };
+    let per_image = h.div_ceil(m) * w.div_ceil(m) * n * n * (cin + cout);
+    (RUN_FLOATS / per_image.max(1)).max(1)
+}
+
+/// NHWC images in, as many out: shapes and the epilogue.
 pub struct Conv<'a> {
+    /// Images of `h x w` pixels, one after the other in the slices [`Conv::run`] takes: their
+    /// tiles go through the same per-point products, so a batch of small maps (training's deep
+    /// layers) makes products of many rows and reads the transformed weights once, not once
+    /// per image.
+    pub images: usize,
     pub h: usize,
     pub w: usize,
     pub cin: usize,
@@ -305,11 +333,11 @@ pub struct Conv<'a> {
 }
 
 impl Conv<'_> {
-    /// `relu?(conv3x3(x, pad 1) + bias + residual?)` for one image `x` (`h x w x cin`) into
-    /// `out` (`h x w x cout`), blocks of tile rows in parallel. The slices must have those
-    /// sizes (a caller's bug otherwise: it panics).
+    /// `relu?(conv3x3(x, pad 1) + bias + residual?)` for the images `x` (`images x h x w x
+    /// cin`) into `out` (`images x h x w x cout`), blocks of tile rows in parallel. The slices
+    /// must have those sizes (a caller's bug otherwise: it panics).
     pub fn run(&self, x: &[f32], residual: Option<&[f32]>, out: &mut [f32]) {
-        let pixels = self.h * self.w;
+        let pixels = self.images * self.h * self.w;
         assert_eq!(x.len(), pixels * self.cin, "winograd: input size");
         assert_eq!(out.len(), pixels * self.cout, "winograd: output size");
         assert!(
@@ -327,24 +355,25 @@ impl Conv<'_> {
         }
     }
 
-    /// Blocks of whole tile rows, each in three passes: the input transform into `v`
-    /// (`[tiles][N²][cin]`), one gemm per point into `m` (`[tiles][N²][cout]`), and the output
-    /// transform with the epilogue. Both buffers hold a tile's values together, so the transforms
-    /// read and write each tile in one run, and a block's two buffers stay in the L2 cache of the
-    /// core that fills and drains them.
+    /// Blocks of whole tile rows (each image's `ceil(h / M)` tile rows after the one
+    /// before's), each in three passes: the input transform into `v` (`[tiles][N²][cin]`), one
+    /// gemm per point into `m` (`[tiles][N²][cout]`), and the output transform with the
+    /// epilogue. Both buffers hold a tile's values together, so the transforms read and write
+    /// each tile in one run, and a block's two buffers stay in the L2 cache of the core that
+    /// fills and drains them.
     ///
-    /// Where a map has enough tile rows, each block is one rayon task and runs its passes on
-    /// one core (its gemms single-threaded). The deep layers' maps are a few tile rows of many
-    /// channels: there one block holds the whole map, and each pass is split across the
-    /// threads (the gemms by point, each thread packing only its points' weights).
+    /// Where the images have enough tile rows, each block is one rayon task and runs its
+    /// passes on one core (its gemms single-threaded). The deep layers' maps are a few tile
+    /// rows of many channels: there one block holds all of them, and each pass is split across
+    /// the threads (the gemms by point, each thread packing only its points' weights).
     fn run_tiles<const M: usize, const N: usize, T: Transform<M, N>>(
         &self,
         x: &[f32],
         residual: Option<&[f32]>,
         out: &mut [f32],
     ) {
-        let (h, w, cin, cout) = (self.h, self.w, self.cin, self.cout);
-        let (th, tw) = (h.div_ceil(M), w.div_ceil(M));
+        let (cin, cout) = (self.cin, self.cout);
+        let (th, tw) = (self.images * self.h.div_ceil(M), self.w.div_ceil(M));
         let per_tile = N * N * (cin + cout);
         let threads = rayon::current_num_threads().max(1);
         // Tile rows whose buffers fit BLOCK_FLOATS, but at least MIN_BLOCK_TILES tiles.
@@ -353,52 +382,49 @@ impl Conv<'_> {
             .max(1);
         let zeros = vec![0f32; cin];
         let small_weights = N * N * cin * cout <= SMALL_WEIGHTS_FLOATS;
+        let dst = SharedOut(out.as_mut_ptr());
         if small_weights && rows * threads <= th {
             // Equal blocks, as many as the map allows at that size.
             let blocks = th.div_ceil(rows);
             let rows = th.div_ceil(blocks);
-            out.par_chunks_mut(rows * M * w * cout)
-                .enumerate()
-                .for_each(|(b, dst)| {
-                    let res = residual.map(|r| &r[b * rows * M * w * cout..][..dst.len()]);
-                    with_scratch(rows * tw * per_tile, |scratch| {
-                        wide(|| {
-                            self.block::<M, N, T>(x, &zeros, b * rows, res, dst, scratch, false)
-                        })
-                    });
+            (0..blocks).into_par_iter().for_each(|b| {
+                let t = b * rows..((b + 1) * rows).min(th);
+                with_scratch(t.len() * tw * per_tile, |scratch| {
+                    wide(|| self.block::<M, N, T>(x, &zeros, t, residual, dst, scratch, false))
                 });
+            });
         } else {
             with_scratch(th * tw * per_tile, |scratch| {
-                self.block::<M, N, T>(x, &zeros, 0, residual, out, scratch, true)
+                self.block::<M, N, T>(x, &zeros, 0..th, residual, dst, scratch, true)
             });
         }
     }
 
-    /// The three passes for the tile rows from `ty0` that output rows `dst` hold (`residual`:
-    /// the same rows of the residual), in order on this thread, or each split across the
-    /// threads when `parallel`.
+    /// The three passes for the tile rows `t` (counted over all images), in order on this
+    /// thread, or each split across the threads when `parallel`; their output rows (and the
+    /// residual's) are read and written in `out` and `residual`, the whole slices.
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     fn block<const M: usize, const N: usize, T: Transform<M, N>>(
         &self,
         x: &[f32],
         zeros: &[f32],
-        ty0: usize,
+        t: std::ops::Range<usize>,
         residual: Option<&[f32]>,
-        dst: &mut [f32],
+        out: SharedOut,
         scratch: &mut [f32],
         parallel: bool,
     ) {
-        let (w, cin, cout) = (self.w, self.cin, self.cout);
+        let (h, w, cin, cout) = (self.h, self.w, self.cin, self.cout);
         let points = N * N;
-        let tw = w.div_ceil(M);
-        let rows = (dst.len() / (w * cout)).div_ceil(M);
-        let tiles = rows * tw;
+        let (th, tw) = (h.div_ceil(M), w.div_ceil(M));
+        let tiles = t.len() * tw;
         let (v, m) = scratch.split_at_mut(tiles * points * cin);
         let m = &mut m[..tiles * points * cout];
         let input = |r: usize, row: &mut [f32]| {
+            let (img, ty) = ((t.start + r) / th, (t.start + r) % th);
             for (tx, vt) in row.chunks_exact_mut(points * cin).enumerate() {
-                self.input_tile::<M, N, T>(x, zeros, ty0 + r, tx, vt);
+                self.input_tile::<M, N, T>(x, zeros, img, ty, tx, vt);
             }
         };
         let gemm = |p: usize, v: &[f32], m: SharedOut| {
@@ -418,8 +444,17 @@ impl Conv<'_> {
                 }
             }
         };
-        let output = |m: &[f32], r: usize, d: &mut [f32]| {
-            let res = residual.map(|res| &res[r * M * w * cout..][..d.len()]);
+        // Tile row r's output rows: up to M of its image's, fewer at the image's bottom edge.
+        let output = |m: &[f32], r: usize| {
+            let (img, ty) = ((t.start + r) / th, (t.start + r) % th);
+            let (y0, y1) = (img * h + ty * M, img * h + (ty * M + M).min(h));
+            let span = y0 * w * cout..y1 * w * cout;
+            let res = residual.map(|res| &res[span.clone()]);
+            // SAFETY: rows y0..y1 of image img, inside out (the caller's images x h x w x cout
+            // floats); no other tile row's output rows overlap them, and no one else reads
+            // them while this runs.
+            let d =
+                unsafe { std::slice::from_raw_parts_mut({ out }.0.add(span.start), span.len()) };
             for tx in 0..tw {
                 let mt = &m[(r * tw + tx) * points * cout..][..points * cout];
                 self.output_tile::<M, N, T>(mt, tx, res, d);
@@ -432,9 +467,9 @@ impl Conv<'_> {
                 .for_each(|(r, row)| wide(|| input(r, row)));
             (0..points).into_par_iter().for_each(|p| gemm(p, v, mp));
             let m = &*m;
-            dst.par_chunks_mut(M * w * cout)
-                .enumerate()
-                .for_each(|(r, d)| wide(|| output(m, r, d)));
+            (0..t.len())
+                .into_par_iter()
+                .for_each(|r| wide(|| output(m, r)));
         } else {
             for (r, row) in v.chunks_mut(tw * points * cin).enumerate() {
                 input(r, row);
@@ -442,32 +477,34 @@ impl Conv<'_> {
             for p in 0..points {
                 gemm(p, v, mp);
             }
-            for (r, d) in dst.chunks_mut(M * w * cout).enumerate() {
-                output(m, r, d);
+            for r in 0..t.len() {
+                output(m, r);
             }
         }
     }
 
-    /// `V = Bt d B` for tile `(ty, tx)` into `vt` (`[N²][cin]`): each patch row transformed,
-    /// then each column of those.
+    /// `V = Bt d B` for tile `(ty, tx)` of image `img` into `vt` (`[N²][cin]`): each patch row
+    /// transformed, then each column of those.
     #[inline(always)]
     fn input_tile<const M: usize, const N: usize, T: Transform<M, N>>(
         &self,
         x: &[f32],
         zeros: &[f32],
+        img: usize,
         ty: usize,
         tx: usize,
         vt: &mut [f32],
     ) {
         let (h, w, cin) = (self.h, self.w, self.cin);
-        // The N x N input patch: slices of cin channels (zeros off the map, the padding).
+        // The N x N input patch: slices of cin channels (zeros off the image, the padding,
+        // also where the next or the last image lies).
         let mut d = [[zeros; N]; N];
         for (i, dr) in d.iter_mut().enumerate() {
             let y = (M * ty + i) as isize - 1;
             for (j, dv) in dr.iter_mut().enumerate() {
                 let xx = (M * tx + j) as isize - 1;
                 if y >= 0 && xx >= 0 && (y as usize) < h && (xx as usize) < w {
-                    *dv = &x[(y as usize * w + xx as usize) * cin..][..cin];
+                    *dv = &x[((img * h + y as usize) * w + xx as usize) * cin..][..cin];
                 }
             }
         }
