@@ -77,22 +77,41 @@ impl Panels {
                 xt[kk * rows + r] = *v;
             }
         }
-        let tile = tile_fn(rows);
+        let (tile, pair) = (tile_fn(rows), pair_fn(rows));
         let blocks: Vec<(usize, Vec<f32>)> = (0..n.div_ceil(COLUMN_BLOCK))
             .into_par_iter()
             .map(|blk| {
                 let (c0, c1) = (blk * COLUMN_BLOCK, ((blk + 1) * COLUMN_BLOCK).min(n));
                 let width = c1 - c0;
                 let mut acc = vec![0f32; rows * width];
-                for c in (c0..c1).step_by(TILE_COLS) {
-                    let cols = (c1 - c).min(TILE_COLS);
+                let panel = |c: usize| {
                     let p = c / TILE_COLS;
-                    let panel = &self.panels[p * k * TILE_COLS..(p + 1) * k * TILE_COLS];
-                    // SAFETY: tile_fn picked a kernel this CPU supports, for these rows.
-                    let t = unsafe { tile(&xt, panel) };
+                    &self.panels[p * k * TILE_COLS..(p + 1) * k * TILE_COLS]
+                };
+                let mut store = |c: usize, t: &Tile| {
+                    let cols = (c1 - c).min(TILE_COLS);
                     for (r, tr) in t.iter().enumerate().take(rows) {
                         let at = r * width + (c - c0);
                         acc[at..at + cols].copy_from_slice(&tr[..cols]);
+                    }
+                };
+                let mut c = c0;
+                while c < c1 {
+                    match pair {
+                        Some(pair) if c + TILE_COLS < c1 => {
+                            // SAFETY: pair_fn picked a kernel this CPU supports, for these rows;
+                            // both panels are inside the weights (c + 16 < c1 <= d_out).
+                            let [t0, t1] = unsafe { pair(&xt, panel(c), panel(c + TILE_COLS)) };
+                            store(c, &t0);
+                            store(c + TILE_COLS, &t1);
+                            c += 2 * TILE_COLS;
+                        }
+                        _ => {
+                            // SAFETY: tile_fn picked a kernel this CPU supports, for these rows.
+                            let t = unsafe { tile(&xt, panel(c)) };
+                            store(c, &t);
+                            c += TILE_COLS;
+                        }
                     }
                 }
                 (c0, acc)
@@ -267,6 +286,71 @@ unsafe fn tile_avx512<const R: usize>(xt: &[f32], panel: &[f32]) -> Tile {
         unsafe { _mm512_storeu_ps(o.as_mut_ptr(), a) };
     }
     out
+}
+
+/// The AVX-512 kernel on two panels at once (32 columns), for 8 to 14 rows: with one panel a
+/// step is a load of weights and a broadcast per row for a multiply-add per row, and the
+/// loads bound it (14 rows ran at 134 GFLOP/s from cache, 15.4 GB/s of weights from memory);
+/// two panels halve the broadcasts per multiply-add. `2R` sums, two weight registers and a
+/// broadcast: 31 of 32 at 14 rows. The same fused multiply-adds in the same order as
+/// [`tile_avx512`]: the same bits.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn tile2_avx512<const R: usize>(xt: &[f32], p0: &[f32], p1: &[f32]) -> [Tile; 2] {
+    use std::arch::x86_64::*;
+    const { assert!(R <= PAIR_MAX_ROWS) };
+    let mut acc = [[_mm512_setzero_ps(); 2]; R];
+    let steps = xt
+        .chunks_exact(R)
+        .zip(p0.chunks_exact(TILE_COLS).zip(p1.chunks_exact(TILE_COLS)));
+    for (xk, (w0, w1)) in steps {
+        // SAFETY: w0 and w1 hold TILE_COLS = 16 floats each.
+        let (w0, w1) = unsafe {
+            _mm_prefetch::<_MM_HINT_T0>(w0.as_ptr().wrapping_add(PREFETCH_FLOATS).cast());
+            _mm_prefetch::<_MM_HINT_T0>(w1.as_ptr().wrapping_add(PREFETCH_FLOATS).cast());
+            (_mm512_loadu_ps(w0.as_ptr()), _mm512_loadu_ps(w1.as_ptr()))
+        };
+        for (a, &xv) in acc.iter_mut().zip(xk) {
+            let x = _mm512_set1_ps(xv);
+            a[0] = _mm512_fmadd_ps(x, w0, a[0]);
+            a[1] = _mm512_fmadd_ps(x, w1, a[1]);
+        }
+    }
+    let mut out = [[[0f32; TILE_COLS]; STREAM_MAX_ROWS]; 2];
+    for (r, a) in acc.iter().enumerate() {
+        for (h, v) in a.iter().enumerate() {
+            // SAFETY: out[h][r] holds 16 floats.
+            unsafe { _mm512_storeu_ps(out[h][r].as_mut_ptr(), *v) };
+        }
+    }
+    out
+}
+
+/// The most rows [`tile2_avx512`] holds in registers, and the fewest it is used for.
+const PAIR_MAX_ROWS: usize = 14;
+#[cfg(target_arch = "x86_64")]
+const PAIR_MIN_ROWS: usize = 8;
+
+type PairFn = unsafe fn(&[f32], &[f32], &[f32]) -> [Tile; 2];
+
+/// The two-panel kernel for this many rows, where it runs (AVX-512, 8 to 14 rows).
+fn pair_fn(rows: usize) -> Option<PairFn> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if isa() == Isa::Avx512 && (PAIR_MIN_ROWS..=PAIR_MAX_ROWS).contains(&rows) {
+            macro_rules! for_rows {
+                ($($r:literal)*) => {
+                    match rows {
+                        $($r => Some(tile2_avx512::<$r> as PairFn),)*
+                        _ => None,
+                    }
+                };
+            }
+            return for_rows!(8 9 10 11 12 13 14);
+        }
+    }
+    let _ = rows;
+    None
 }
 
 /// Rows of sums the AVX2 kernel holds in registers at once: two registers per row (16 columns),
