@@ -300,9 +300,10 @@ fn transform_weights<const M: usize, const N: usize, T: Transform<M, N>>(
     u
 }
 
-/// The floats one run's buffers may take where it keeps them for the whole map (the deep
-/// layers, whose products are split by point): 32 MiB, about three of layer3's 480x640
-/// images at batch 8.
+/// The floats a run's buffers should take (4 MiB): small maps go many images a run (all eight
+/// of layer2's 12x16 at 96x128), a 480x640 image of any layer one a run. Two 480x640 images a
+/// run (layer2's buffers 22 MB instead of 11) measured slower: 273-306 ms against 249-265 for
+/// the trunk's training forward at 2 x 480x640 (`time_backbone_train`, AVX2).
 const RUN_FLOATS: usize = 1024 * 1024;
 
 /// How many `h x w` images one [`Conv`] run should take at most: as many as keep a run's
