@@ -978,7 +978,7 @@ impl Geometry {
             && self.stride == 1
             && self.padding == 1
             && winograd::supports(self.cin, self.cout)
-            && winograd::takes(self.batch, self.h, self.w)
+            && winograd::takes(self.h, self.w)
     }
 
     pub(super) fn k(&self) -> usize {
@@ -1238,12 +1238,12 @@ mod tests {
             (4, 7, 3, 2, 1, [2, 10, 13]),
             (6, 5, 1, 2, 0, [2, 9, 8]),
             (16, 12, 3, 1, 1, [3, 12, 14]),
-            // Winograd (16-channel multiples, maps `winograd::takes`): F(4x4) and F(2x2), and
-            // three images of 11 rows in one run (Winograd only as a batch; each image's last
-            // tile row overhangs it, where the next image's rows must read as padding).
+            // Winograd (16-channel multiples, maps `winograd::takes`): F(4x4) and F(2x2), the
+            // images of a batch in one run (each image's last tile row overhangs it, where the
+            // next image's rows must read as padding).
             (16, 32, 3, 1, 1, [2, 17, 19]),
             (32, 512, 3, 1, 1, [2, 16, 17]),
-            (16, 32, 3, 1, 1, [3, 11, 13]),
+            (16, 32, 3, 1, 1, [3, 17, 16]),
             // The input projection: 1x1 with a bias.
             (8, 6, 1, 1, 0, [2, 3, 4]),
         ] {
@@ -1265,7 +1265,7 @@ mod tests {
             let y_burn = conv.forward(x2.clone());
             let what = format!("{cin}->{cout} k{k} s{stride} p{pad} {b}x{h}x{w}");
             // Winograd's transforms add fp32 rounding (F(4x4)'s coefficients reach 8 and 1/24).
-            let winograd = k == 3 && stride == 1 && winograd::takes(b, h, w) && cin % 16 == 0;
+            let winograd = k == 3 && stride == 1 && winograd::takes(h, w) && cin % 16 == 0;
             let tol = if winograd { 1e-4 } else { 1e-5 };
             assert_eq!(y_ours.dims(), y_burn.dims(), "{what}");
             // A weighted sum, so each output element has its own gradient.

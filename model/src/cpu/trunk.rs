@@ -157,9 +157,7 @@ impl PackedConv {
     fn forward(&self, x: &FeatureMap, residual: Option<&FeatureMap>, relu: bool) -> FeatureMap {
         let _span = profile::span(Group::Convolution, self.flop(x));
         match &self.winograd {
-            Some(u) if winograd::takes(x.n, x.h, x.w) => {
-                self.forward_winograd(u, x, residual, relu)
-            }
+            Some(u) if winograd::takes(x.h, x.w) => self.forward_winograd(u, x, residual, relu),
             _ => self.forward_im2col(x, residual, relu),
         }
     }

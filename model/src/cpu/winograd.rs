@@ -47,15 +47,14 @@ pub fn supports(cin: usize, cout: usize) -> bool {
     cin.is_multiple_of(LANES) && cout.is_multiple_of(LANES)
 }
 
-/// Whether `images` maps of `h x w` pixels take the Winograd path: at least 256 pixels in all
-/// and 128 per image. On fewer im2col measured as fast or faster: one image of 12x16 (layer2 at
-/// 96x128 at inference) and the 6x8 and 3x4 maps of layer3 and layer4 at 96x128 even at batch
-/// 8, where F(4x4)'s tiles overhang the map by a quarter and the transformed weights are larger
-/// than the products (training's input gradient of layer3 at batch 8: 3.8-4.4 ms by im2col,
-/// 6.1-6.3 by Winograd). Eight images of 12x16 in one run measured faster than im2col (layer2's
-/// forward and input gradient at batch 8, 96x128: 4.5-5.2 ms to 2.8-3.1 each).
-pub(crate) fn takes(images: usize, h: usize, w: usize) -> bool {
-    images * h * w >= 256 && h * w >= 128
+/// Whether maps of `h x w` pixels take the Winograd path: at least 256 pixels per image. On
+/// fewer, im2col measured as fast or faster, also where a batch makes products of many tiles:
+/// layer2 at 96x128 (8 images of 12x16) by Winograd in training took the camera recipe
+/// (`configs/aloha_sim_vision_fast.toml`) from 4.0-4.3 to 2.5-3.8 steps/s at AVX-512 and gained
+/// 1-2% at AVX2; layer3's input gradient at batch 8 (6x8 maps) took 6.1-6.3 ms against 3.8-4.4
+/// by im2col.
+pub(crate) fn takes(h: usize, w: usize) -> bool {
+    h * w >= 256
 }
 
 /// F(4x4, 3x3), but F(2x2, 3x3) on layer4 (512 channels): there the two measured about as fast
