@@ -25,11 +25,7 @@ fn best_ms(mut f: impl FnMut()) -> f64 {
 
 fn main() -> anyhow::Result<()> {
     let device = Device::flex();
-    let only: Option<usize> = std::env::var("ONLY").ok().and_then(|v| v.parse().ok());
     for (c, h, w) in [(64, 120, 160), (128, 60, 80), (256, 30, 40), (512, 15, 20)] {
-        if only.is_some_and(|o| o != c) {
-            continue;
-        }
         let conv = Conv2dConfig::new([c, c], [3, 3])
             .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
             .init(&device);
@@ -44,7 +40,7 @@ fn main() -> anyhow::Result<()> {
         let x: Vec<f32> = (0..h * w * c).map(|i| (i as f32 * 0.37).sin()).collect();
         let mut out = vec![0f32; h * w * c];
         let mut times = Vec::new();
-        for tile in [Tile::F4, Tile::F4] {
+        for tile in [Tile::F2, Tile::F4] {
             let u = Weights::new(&weight, c, c, tile);
             let run = Conv {
                 images: 1,
@@ -60,10 +56,6 @@ fn main() -> anyhow::Result<()> {
         }
         let xb = Tensor::<4>::from_data(TensorData::new(x.clone(), [1, h, w, c]), &device)
             .permute([0, 3, 1, 2]);
-        if only.is_some() {
-            println!("{times:?}");
-            continue;
-        }
         let burn_ms = best_ms(|| {
             let _ = conv.forward(xb.clone()).into_data();
         });

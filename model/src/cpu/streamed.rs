@@ -327,6 +327,7 @@ unsafe fn tile2_avx512<const R: usize>(xt: &[f32], p0: &[f32], p1: &[f32]) -> [T
 }
 
 /// The most rows [`tile2_avx512`] holds in registers, and the fewest it is used for.
+#[cfg(target_arch = "x86_64")]
 const PAIR_MAX_ROWS: usize = 14;
 #[cfg(target_arch = "x86_64")]
 const PAIR_MIN_ROWS: usize = 8;

@@ -231,6 +231,11 @@ pub struct Weights {
 }
 
 impl Weights {
+    /// The tile size the weights were transformed for.
+    pub fn tile(&self) -> Tile {
+        self.tile
+    }
+
     /// `w`: the convolution's weights, `[cout][cin][3][3]`.
     pub fn new(w: &[f32], cin: usize, cout: usize, tile: Tile) -> Self {
         let slivers = slivers_run();
