@@ -718,7 +718,8 @@ fn flip_kernel(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
 }
 
 /// A 3x3 stride-1 pad-1 convolution of NCHW `x` with `w` (`[cout][cin][3][3]`) by
-/// [`winograd`] through NHWC, as many images a run as [`winograd::images_per_run`] allows.
+/// [`winograd`] through NHWC, a run of images at a time (as many as
+/// [`winograd::Weights::images_per_run`] allows), so the NHWC copies are a run's size.
 fn winograd_nchw(
     x: &[f32],
     w: &[f32],
@@ -729,10 +730,9 @@ fn winograd_nchw(
     width: usize,
 ) -> Vec<f32> {
     let hw = h * width;
-    let tile = winograd_tile(cout);
-    let weights = winograd::Weights::new(w, cin, cout, tile);
+    let weights = winograd::Weights::new(w, cin, cout, winograd_tile(cout));
     let bias = vec![0f32; cout];
-    let group = winograd::images_per_run(tile, h, width, cin, cout).min(batch);
+    let group = weights.images_per_run(h, width).min(batch);
     let mut y = vec![0f32; batch * cout * hw];
     let (mut x_hwc, mut y_hwc) = (vec![0f32; group * hw * cin], vec![0f32; group * hw * cout]);
     for (g, y_g) in y.chunks_mut(group * cout * hw).enumerate() {

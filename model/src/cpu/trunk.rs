@@ -163,7 +163,7 @@ impl PackedConv {
     }
 
     /// The 3x3 stride-1 convolution by Winograd (the tile size its weights were transformed
-    /// for), as many images a run as [`winograd::images_per_run`] allows.
+    /// for).
     fn forward_winograd(
         &self,
         u: &winograd::Weights,
@@ -171,25 +171,18 @@ impl PackedConv {
         residual: Option<&FeatureMap>,
         relu: bool,
     ) -> FeatureMap {
-        let (img_in, img_out) = (x.h * x.w * self.cin, x.h * x.w * self.cout);
-        let group = winograd::images_per_run(u.tile(), x.h, x.w, self.cin, self.cout);
-        let mut out = vec![0f32; x.n * img_out];
-        for (g, dst) in out.chunks_mut(group * img_out).enumerate() {
-            let images = dst.len() / img_out;
-            let conv = winograd::Conv {
-                images,
-                h: x.h,
-                w: x.w,
-                cin: self.cin,
-                cout: self.cout,
-                weights: u,
-                bias: &self.bias,
-                relu,
-            };
-            let at = g * group;
-            let res = residual.map(|r| &r.data[at * img_out..(at + images) * img_out]);
-            conv.run(&x.data[at * img_in..(at + images) * img_in], res, dst);
-        }
+        let conv = winograd::Conv {
+            images: x.n,
+            h: x.h,
+            w: x.w,
+            cin: self.cin,
+            cout: self.cout,
+            weights: u,
+            bias: &self.bias,
+            relu,
+        };
+        let mut out = vec![0f32; x.n * x.h * x.w * self.cout];
+        conv.run(&x.data, residual.map(|r| &r.data[..]), &mut out);
         FeatureMap {
             n: x.n,
             h: x.h,

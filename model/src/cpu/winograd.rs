@@ -231,11 +231,6 @@ pub struct Weights {
 }
 
 impl Weights {
-    /// The tile size the weights were transformed for.
-    pub fn tile(&self) -> Tile {
-        self.tile
-    }
-
     /// `w`: the convolution's weights, `[cout][cin][3][3]`.
     pub fn new(w: &[f32], cin: usize, cout: usize, tile: Tile) -> Self {
         let slivers = slivers_run();
@@ -304,21 +299,27 @@ fn transform_weights<const M: usize, const N: usize, T: Transform<M, N>>(
     u
 }
 
-/// The floats a run's buffers should take (4 MiB): small maps go many images a run (all eight
-/// of layer2's 12x16 at 96x128), a 480x640 image of any layer one a run. Two 480x640 images a
-/// run (layer2's buffers 22 MB instead of 11) measured slower: 273-306 ms against 249-265 for
-/// the trunk's training forward at 2 x 480x640 (`time_backbone_train`, AVX2).
+/// The floats a run's buffers should take (4 MiB): small maps go several images a run (four of
+/// layer1's 24x32 at 96x128), a 480x640 image of any layer one a run. Two 480x640 images a run
+/// (layer2's buffers 22 MB instead of 11) measured slower: 273-306 ms against 249-265 for the
+/// trunk's training forward at 2 x 480x640 (`time_backbone_train`, AVX2). The unit tests use a
+/// small bound so that they see runs of one image and of several.
+#[cfg(not(test))]
 const RUN_FLOATS: usize = 1024 * 1024;
+#[cfg(test)]
+const RUN_FLOATS: usize = 80 * 1024;
 
-/// How many `h x w` images one [`Conv`] run should take at most: as many as keep a run's
-/// buffers within [`RUN_FLOATS`], at least one.
-pub fn images_per_run(tile: Tile, h: usize, w: usize, cin: usize, cout: usize) -> usize {
-    let (m, n) = match tile {
-        Tile::F2 => (2, 4),
-        Tile::F4 => (4, 6),
-    };
-    let per_image = h.div_ceil(m) * w.div_ceil(m) * n * n * (cin + cout);
-    (RUN_FLOATS / per_image.max(1)).max(1)
+impl Weights {
+    /// How many `h x w` images one run takes at most ([`Conv::run`] goes through a batch in
+    /// runs of that many): as many as keep a run's buffers within [`RUN_FLOATS`], at least one.
+    pub fn images_per_run(&self, h: usize, w: usize) -> usize {
+        let (m, n) = match self.tile {
+            Tile::F2 => (2, 4),
+            Tile::F4 => (4, 6),
+        };
+        let per_image = h.div_ceil(m) * w.div_ceil(m) * n * n * (self.cin + self.cout);
+        (RUN_FLOATS / per_image.max(1)).max(1)
+    }
 }
 
 /// NHWC images in, as many out: shapes and the epilogue.
@@ -339,8 +340,9 @@ pub struct Conv<'a> {
 
 impl Conv<'_> {
     /// `relu?(conv3x3(x, pad 1) + bias + residual?)` for the images `x` (`images x h x w x
-    /// cin`) into `out` (`images x h x w x cout`), blocks of tile rows in parallel. The slices
-    /// must have those sizes (a caller's bug otherwise: it panics).
+    /// cin`) into `out` (`images x h x w x cout`), in runs of [`Weights::images_per_run`]
+    /// images, each in blocks of tile rows in parallel. The slices must have those sizes (a
+    /// caller's bug otherwise: it panics).
     pub fn run(&self, x: &[f32], residual: Option<&[f32]>, out: &mut [f32]) {
         let pixels = self.images * self.h * self.w;
         assert_eq!(x.len(), pixels * self.cin, "winograd: input size");
@@ -354,9 +356,18 @@ impl Conv<'_> {
             (self.cin, self.cout),
             "winograd: weights for other channel counts"
         );
-        match self.weights.tile {
-            Tile::F2 => self.run_tiles::<2, 4, F2>(x, residual, out),
-            Tile::F4 => self.run_tiles::<4, 6, F4>(x, residual, out),
+        let group = self.weights.images_per_run(self.h, self.w);
+        let (img_in, img_out) = (self.h * self.w * self.cin, self.h * self.w * self.cout);
+        for (g, dst) in out.chunks_mut(group * img_out).enumerate() {
+            let images = dst.len() / img_out;
+            let at = g * group;
+            let run = Conv { images, ..*self };
+            let x = &x[at * img_in..(at + images) * img_in];
+            let res = residual.map(|r| &r[at * img_out..(at + images) * img_out]);
+            match self.weights.tile {
+                Tile::F2 => run.run_tiles::<2, 4, F2>(x, res, dst),
+                Tile::F4 => run.run_tiles::<4, 6, F4>(x, res, dst),
+            }
         }
     }
 
