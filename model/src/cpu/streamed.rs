@@ -398,20 +398,26 @@ unsafe fn tile_avx2<const R: usize>(xt: &[f32], panel: &[f32]) -> Tile {
             // The next run's weights (past the panel's end: the next panel, which the next
             // call reads; a prefetch of any address is harmless).
             next: panel.as_ptr().wrapping_add(k1 * TILE_COLS),
-            groups,
         };
         for (j, r0) in (0..R).step_by(size).enumerate() {
             let group = &mut sums[r0..(r0 + size).min(R)];
             // SAFETY: AVX2 and FMA as this function; each kernel gets as many sums as its rows.
             unsafe {
-                match group.len() {
-                    1 => group_avx2::<1>(&run, r0, j, group),
-                    2 => group_avx2::<2>(&run, r0, j, group),
-                    3 => group_avx2::<3>(&run, r0, j, group),
-                    4 => group_avx2::<4>(&run, r0, j, group),
-                    5 => group_avx2::<5>(&run, r0, j, group),
-                    _ => group_avx2::<6>(&run, r0, j, group),
+                macro_rules! dispatch {
+                    ($(($g:literal, $n:literal))*) => {
+                        match (group.len(), groups) {
+                            $(($g, $n) => group_avx2::<$g, $n>(&run, r0, j, group),)*
+                            (g, n) => unreachable!("{g} rows in one of {n} groups"),
+                        }
+                    };
                 }
+                // Up to 6 rows in one group; 7-12 in two of 4-6 (and the second of 7 rows:
+                // 3); 13-16 in three of 5 or 6, the last 3-5 (13: 5, 5, 3; 16: 6, 6, 4).
+                dispatch!(
+                    (1, 1)(2, 1)(3, 1)(4, 1)(5, 1)(6, 1)(3, 2)(4, 2)(5, 2)(6, 2)(3, 3)(4, 3)(5, 3)(
+                        6, 3
+                    )
+                )
             }
         }
     }
@@ -427,33 +433,39 @@ unsafe fn tile_avx2<const R: usize>(xt: &[f32], panel: &[f32]) -> Tile {
 }
 
 /// One run of steps of the AVX2 kernel: its inputs (`steps * rows` floats) and weights (`steps *
-/// TILE_COLS`), where the next run's weights start, and how many row groups share the run.
+/// TILE_COLS`) and where the next run's weights start.
 #[cfg(target_arch = "x86_64")]
 struct Run<'a> {
     xt: &'a [f32],
     rows: usize,
     panel: &'a [f32],
     next: *const f32,
-    groups: usize,
 }
 
-/// `G` rows of the AVX2 kernel, from row `r0`, over one run: `sums` those rows' sums; group `j`
-/// of the run asks for its share of the next run's weights (one 64-byte step of them every
-/// `groups` steps).
+/// `G` rows of the AVX2 kernel, from row `r0`, over one run of a kernel with `N` row groups:
+/// `sums` those rows' sums; group `j` of the run asks for its share of the next run's weights
+/// (one 64-byte step of them every `N` steps).
+///
+/// Compiled on its own (never inlined), with the steps in blocks of `N` whose first step asks
+/// for the next line: inlined into the kernel, with that test made once per step (a counter
+/// and a branch), LLVM kept the sums of some row counts in memory, a load and a store around
+/// every multiply-add (8, 10, 12 and 15 rows, groups of equal size: 12 x 4608 x 512, layer4's
+/// convolutions at 96x128, took 0.59-0.61 ms against 0.33 now, 12 x 2304 x 512 0.38-0.41
+/// against 0.22; one layer over and over, AVX2, 2 threads on an AMD EPYC Zen 5).
 ///
 /// # Safety
 /// The CPU must have AVX2 and FMA; `sums` must hold `G` rows.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-#[inline]
-unsafe fn group_avx2<const G: usize>(
+#[inline(never)]
+unsafe fn group_avx2<const G: usize, const N: usize>(
     run: &Run,
     r0: usize,
     j: usize,
     sums: &mut [[std::arch::x86_64::__m256; 2]],
 ) {
     use std::arch::x86_64::*;
-    let (steps, rows, n) = (run.panel.len() / TILE_COLS, run.rows, run.groups);
+    let (steps, rows) = (run.panel.len() / TILE_COLS, run.rows);
     assert!(r0 + G <= rows && run.xt.len() >= steps * rows && sums.len() >= G);
     let mut acc = [[_mm256_setzero_ps(); 2]; G];
     // Element by element, as measured (a `copy_from_slice` version ran no faster).
@@ -461,33 +473,49 @@ unsafe fn group_avx2<const G: usize>(
     for g in 0..G {
         acc[g] = sums[g];
     }
-    // Step c = j * steps + s of the run's n * steps asks for the next run's step c / n when c is
-    // a multiple of n.
-    let c0 = j * steps;
-    let (mut until, mut ahead) = (
-        (n - c0 % n) % n,
-        run.next.wrapping_add(c0.div_ceil(n) * TILE_COLS),
-    );
-    let (mut w, mut x) = (run.panel.as_ptr(), run.xt.as_ptr().wrapping_add(r0));
-    for _ in 0..steps {
-        if until == 0 {
-            _mm_prefetch::<_MM_HINT_T0>(ahead.cast());
-            ahead = ahead.wrapping_add(TILE_COLS);
-            until = n;
-        }
-        until -= 1;
-        // SAFETY: each step reads TILE_COLS = 16 floats of the panel and G of the step's `rows`
-        // inputs from r0, inside the slices by the assert.
-        unsafe {
-            let (w0, w1) = (_mm256_loadu_ps(w), _mm256_loadu_ps(w.add(8)));
+    let (w0, x0) = (run.panel.as_ptr(), run.xt.as_ptr().wrapping_add(r0));
+    // One step: 16 columns of weights against G inputs. SAFETY (where used): step `$s` reads
+    // TILE_COLS = 16 floats of the panel and G of the step's `rows` inputs from r0, inside the
+    // slices by the assert.
+    macro_rules! step {
+        ($s:expr) => {{
+            let s: usize = $s;
+            let (w, x) = (w0.add(s * TILE_COLS), x0.add(s * rows));
+            let (wa, wb) = (_mm256_loadu_ps(w), _mm256_loadu_ps(w.add(8)));
             for (g, a) in acc.iter_mut().enumerate() {
                 let b = _mm256_broadcast_ss(&*x.add(g));
-                a[0] = _mm256_fmadd_ps(b, w0, a[0]);
-                a[1] = _mm256_fmadd_ps(b, w1, a[1]);
+                a[0] = _mm256_fmadd_ps(b, wa, a[0]);
+                a[1] = _mm256_fmadd_ps(b, wb, a[1]);
             }
+        }};
+    }
+    // Step c = j * steps + s of the run's N * steps asks for the next run's step c / N when c is
+    // a multiple of N: the first such step of this group is `first`.
+    let c0 = j * steps;
+    let first = ((N - c0 % N) % N).min(steps);
+    let mut ahead = run.next.wrapping_add(c0.div_ceil(N) * TILE_COLS);
+    let mut s = 0;
+    // SAFETY: every step below is inside the run (s < steps).
+    unsafe {
+        while s < first {
+            step!(s);
+            s += 1;
         }
-        w = w.wrapping_add(TILE_COLS);
-        x = x.wrapping_add(rows);
+        while s + N <= steps {
+            _mm_prefetch::<_MM_HINT_T0>(ahead.cast());
+            ahead = ahead.wrapping_add(TILE_COLS);
+            for i in 0..N {
+                step!(s + i);
+            }
+            s += N;
+        }
+        if s < steps {
+            _mm_prefetch::<_MM_HINT_T0>(ahead.cast());
+        }
+        while s < steps {
+            step!(s);
+            s += 1;
+        }
     }
     sums[..G].copy_from_slice(&acc);
 }
@@ -538,6 +566,10 @@ mod tests {
             (11, 129, 20),
             (8, 40, 70),
             (16, 48, 33),
+            (7, 150, 40),
+            (12, 200, 20),
+            (13, 131, 17),
+            (15, 70, 16),
             (17, 96, 260),
             (100, 33, 9),
         ] {
@@ -558,5 +590,41 @@ mod tests {
                 .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
             assert!(err <= 1e-5, "{rows}x{k}x{n}: max abs err {err}");
         }
+    }
+
+    /// Every row count's kernel at this CPU's instruction set gives the bits of the plain loop
+    /// in the order of `d_in` (with fused multiply-adds where the kernel has them), at lengths that end
+    /// runs of the AVX2 kernel part-way and start its later row groups between two of the
+    /// steps that ask for weights ahead: a step skipped, repeated or taken out of order shows.
+    #[test]
+    fn kernels_give_the_fma_bits() {
+        let (k, fill) = (200, |i: usize| ((i * 7919) % 211) as f32 / 53.0 - 2.0);
+        let panel: Vec<f32> = (0..k * TILE_COLS).map(fill).collect();
+        #[cfg(target_arch = "x86_64")]
+        let fma = matches!(isa(), Isa::Avx2 | Isa::Avx512);
+        #[cfg(not(target_arch = "x86_64"))]
+        let fma = false;
+        macro_rules! check {
+            ($($r:literal)*) => {$({
+                let xt: Vec<f32> = (0..k * $r).map(|i| fill(i + 17)).collect();
+                // SAFETY: tile_fn's kernel runs on this CPU; xt holds k steps of the rows.
+                let got = unsafe { tile_fn($r)(&xt, &panel) };
+                let want = match fma {
+                    true => tile_body::<$r, true>(&xt, &panel),
+                    false => tile_body::<$r, false>(&xt, &panel),
+                };
+                for r in 0..$r {
+                    for c in 0..TILE_COLS {
+                        assert_eq!(
+                            got[r][c].to_bits(),
+                            want[r][c].to_bits(),
+                            "{} rows: row {r}, column {c}",
+                            $r
+                        );
+                    }
+                }
+            })*};
+        }
+        check!(1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16);
     }
 }
