@@ -12,6 +12,7 @@ use burn::nn::Linear;
 use burn::tensor::{Tensor, TensorData};
 use rayon::prelude::*;
 
+use super::base::SharedOut;
 #[cfg(target_arch = "x86_64")]
 use super::isa::{Isa, isa};
 use super::profile;
@@ -71,28 +72,40 @@ impl Panels {
             "streamed linear: {rows} rows to stream"
         );
         // The rows transposed, `[k][rows]`: a step of the kernel reads one run of them.
-        let mut xt = vec![0f32; k * rows];
-        for (r, xr) in x.chunks_exact(k).take(rows).enumerate() {
-            for (kk, v) in xr.iter().enumerate() {
-                xt[kk * rows + r] = *v;
-            }
+        assert!(
+            x.len() >= rows * k,
+            "streamed linear: {} inputs for {rows} x {k}",
+            x.len()
+        );
+        // Written in order, reading the rows side by side.
+        let mut xt = Vec::with_capacity(k * rows);
+        for kk in 0..k {
+            xt.extend((0..rows).map(|r| x[r * k + kk]));
         }
         let (tile, pair) = (tile_fn(rows), pair_fn(rows));
-        let blocks: Vec<(usize, Vec<f32>)> = (0..n.div_ceil(COLUMN_BLOCK))
+        // Each task writes its own columns of every row straight into the output.
+        let mut out = vec![0f32; rows * n];
+        let dst = SharedOut(out.as_mut_ptr());
+        (0..n.div_ceil(COLUMN_BLOCK))
             .into_par_iter()
-            .map(|blk| {
+            .for_each(|blk| {
                 let (c0, c1) = (blk * COLUMN_BLOCK, ((blk + 1) * COLUMN_BLOCK).min(n));
-                let width = c1 - c0;
-                let mut acc = vec![0f32; rows * width];
                 let panel = |c: usize| {
                     let p = c / TILE_COLS;
                     &self.panels[p * k * TILE_COLS..(p + 1) * k * TILE_COLS]
                 };
-                let mut store = |c: usize, t: &Tile| {
+                let store = |c: usize, t: &Tile| {
                     let cols = (c1 - c).min(TILE_COLS);
                     for (r, tr) in t.iter().enumerate().take(rows) {
-                        let at = r * width + (c - c0);
-                        acc[at..at + cols].copy_from_slice(&tr[..cols]);
+                        // SAFETY: row r's columns c..c + cols are inside out (c + cols <= c1 <= n,
+                        // r < rows) and this block's alone.
+                        unsafe {
+                            std::ptr::copy_nonoverlapping(
+                                tr.as_ptr(),
+                                { dst }.0.add(r * n + c),
+                                cols,
+                            )
+                        };
                     }
                 };
                 let mut c = c0;
@@ -114,16 +127,7 @@ impl Panels {
                         }
                     }
                 }
-                (c0, acc)
-            })
-            .collect();
-        let mut out = vec![0f32; rows * n];
-        for (c0, acc) in blocks {
-            let width = acc.len() / rows.max(1);
-            for (r, a) in acc.chunks_exact(width.max(1)).enumerate() {
-                out[r * n + c0..r * n + c0 + width].copy_from_slice(a);
-            }
-        }
+            });
         out
     }
 }
