@@ -14,11 +14,16 @@ use act_model::cpu::streamed::CpuLinear;
 use burn::nn::LinearConfig;
 use burn::tensor::{Device, Distribution, Tensor};
 
+/// The feed-forward's two linears at `rows` rows, as `(rows, d_in, d_out)`.
+fn feed_forward(rows: usize) -> Vec<(usize, usize, usize)> {
+    vec![(rows, 512, 3200), (rows, 3200, 512)]
+}
+
 /// `(rows, d_in, d_out)` from `R` (both feed-forward shapes) or `RxKxN`.
 fn shapes(arg: &str) -> Option<Vec<(usize, usize, usize)>> {
     let parts: Option<Vec<usize>> = arg.split('x').map(|p| p.parse().ok()).collect();
     match parts?.as_slice() {
-        [r] => Some(vec![(*r, 512, 3200), (*r, 3200, 512)]),
+        [r] => Some(feed_forward(*r)),
         [r, k, n] => Some(vec![(*r, *k, *n)]),
         _ => None,
     }
@@ -37,11 +42,7 @@ fn main() {
         }
     }
     if cases.is_empty() {
-        cases = [3, 14]
-            .iter()
-            .flat_map(|r| shapes(&r.to_string()))
-            .flatten()
-            .collect();
+        cases = [3, 14].into_iter().flat_map(feed_forward).collect();
     }
     for (rows, k, n) in cases {
         // Enough distinct layers that their weights cannot sit in any cache.

@@ -453,9 +453,8 @@ struct Run<'a> {
 /// Compiled on its own (never inlined), with the steps in blocks of `N` whose first step asks
 /// for the next line: inlined into the kernel, with that test made once per step (a counter
 /// and a branch), LLVM kept the sums of some row counts in memory, a load and a store around
-/// every multiply-add (8, 10, 12 and 15 rows, groups of equal size: 12 x 4608 x 512, layer4's
-/// convolutions at 96x128, took 0.59-0.61 ms against 0.33 now, 12 x 2304 x 512 0.38-0.41
-/// against 0.22; one layer over and over, AVX2, 2 threads on an AMD EPYC Zen 5).
+/// every multiply-add (8, 10, 12 and 15 rows, groups of equal size; the timings are in
+/// docs/cpu-kernels.md, inference item 19).
 ///
 /// # Safety
 /// The CPU must have AVX2 and FMA; `sums` must hold `G` rows.
@@ -597,9 +596,10 @@ mod tests {
     }
 
     /// Every row count's kernel at this CPU's instruction set gives the bits of the plain loop
-    /// in the order of `d_in` (with fused multiply-adds where the kernel has them), at lengths that end
-    /// runs of the AVX2 kernel part-way and start its later row groups between two of the
-    /// steps that ask for weights ahead: a step skipped, repeated or taken out of order shows.
+    /// in the order of `d_in` (with fused multiply-adds where the kernel has them), at lengths
+    /// that end runs of the AVX2 kernel part-way and start its later row groups between two of
+    /// the steps that ask for weights ahead: a step skipped, repeated or taken out of order
+    /// shows.
     #[test]
     fn kernels_give_the_fma_bits() {
         let (k, fill) = (200, |i: usize| ((i * 7919) % 211) as f32 / 53.0 - 2.0);
