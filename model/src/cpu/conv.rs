@@ -27,6 +27,7 @@
 //! The 3x3 stride-1 convolutions on maps of at least 256 pixels take [`winograd`] (as at
 //! inference) for the forward and the input gradient instead: the input gradient of such a
 //! convolution is the same convolution with the kernel flipped and its channel axes swapped.
+//! Their weight gradient takes [`winograd_grad`], the same transforms run backwards.
 //!
 //! The backbone's convolutions take [`conv2d_bn`]: the frozen batch norm after each, the block's
 //! residual and ReLU applied in one parallel pass over the output, and their backward steps in
@@ -64,6 +65,7 @@ use super::base::{SharedOut, f32s, in_place, tensor};
 use super::gemm::{Parallelism, gemm_call, gemm_slice};
 use super::profile::{self, Group};
 use super::winograd::{self, winograd_tile};
+use super::winograd_grad;
 
 /// At most this many floats of im2col matrix per gemm group (64 MB); a group has at least one
 /// image. The unit tests use a small bound so that they see groups of one and of several images.
@@ -459,7 +461,14 @@ impl TrainConv for Flex {
         // and splits neither over the pixels (`time_weight_grad`, batch 8 at 96x128: the stem
         // 14.7 ms against 3.4, layer1 12.3 against 2.8). With 256 and 512 channels the
         // orientations run alike, the split is slower, and the transpose back costs more than
-        // it saves. Large maps take the tiles of [`weight_grad_tiled`].
+        // it saves. Large maps take the tiles of [`weight_grad_tiled`]. The 3x3 stride-1
+        // convolutions that run forward by Winograd take its transforms here too, with 4 (or
+        // 2.25) times fewer multiplies: at batch 8, AVX2, layer2-4 at 480x640 and layer1 at
+        // 96x128 in about half the time, layer1 at 480x640 in 0.65-0.75 of it.
+        if g.winograd() {
+            let dw = winograd_weight_grad_nchw(&x, &dy, &g);
+            return tensor(dw, [g.cout, g.cin, g.kernel, g.kernel]);
+        }
         if g.tiled() {
             return weight_grad_tiled(&g, &x, &dy);
         }
@@ -766,6 +775,41 @@ fn winograd_nchw(
         }
     }
     y
+}
+
+/// The weight gradient of a 3x3 stride-1 pad-1 convolution of NCHW `x` with output gradient
+/// `dy` by [`winograd_grad`] through NHWC, a run of images at a time (as many as
+/// [`winograd_grad::WeightGrad::images_per_run`] says).
+fn winograd_weight_grad_nchw(x: &[f32], dy: &[f32], g: &Geometry) -> Vec<f32> {
+    let (cin, cout, hw) = (g.cin, g.cout, g.h * g.w);
+    let mut grad = winograd_grad::WeightGrad::new(cin, cout, winograd_tile(cout));
+    let group = grad.images_per_run(g.h, g.w).min(g.batch);
+    let (mut x_hwc, mut dy_hwc) = (
+        Scratch::take(group * hw * cin),
+        Scratch::take(group * hw * cout),
+    );
+    for at in (0..g.batch).step_by(group) {
+        let images = group.min(g.batch - at);
+        for i in 0..images {
+            let b = at + i;
+            transpose(
+                &x[b * cin * hw..][..cin * hw],
+                cin,
+                hw,
+                &mut x_hwc[i * hw * cin..],
+            );
+            let dy_b = &dy[b * cout * hw..][..cout * hw];
+            transpose(dy_b, cout, hw, &mut dy_hwc[i * hw * cout..]);
+        }
+        grad.add(
+            &x_hwc[..images * hw * cin],
+            &dy_hwc[..images * hw * cout],
+            images,
+            g.h,
+            g.w,
+        );
+    }
+    grad.finish()
 }
 
 /// `dst[c][r] = src[r][c]` for a `rows x cols` row-major `src`, in parallel over 64 x 64 tiles.

@@ -12,7 +12,8 @@
 //!   few rows streamed through their weights.
 //! - Training, as burn backend extensions with their own backward on Flex (burn's ops on every
 //!   other device): [`conv`], the backbone's convolutions with their batch norm, residual and
-//!   ReLU (im2col + gemm, Winograd for 3x3 stride 1), and [`stem`], conv1 with its pool;
+//!   ReLU (im2col + gemm, Winograd for 3x3 stride 1: [`winograd_grad`] its weight gradient),
+//!   and [`stem`], conv1 with its pool;
 //!   [`linear`], the transformer's linear
 //!   layers (also inference's above a few rows); [`attention`], the attention core, with
 //!   [`softmax`] vectorized;
@@ -33,3 +34,4 @@ pub mod stem;
 pub mod streamed;
 pub mod trunk;
 pub mod winograd;
+pub mod winograd_grad;

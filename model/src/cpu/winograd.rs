@@ -23,8 +23,8 @@ use super::sgemm::NR;
 
 /// Channels per step of the transforms: fixed-size arrays the compiler vectorizes. Both
 /// channel counts must be multiples of it ([`supports`]).
-const LANES: usize = 16;
-type Lanes = [f32; LANES];
+pub(super) const LANES: usize = 16;
+pub(super) type Lanes = [f32; LANES];
 
 /// The floats a block of tiles on one core aims at, transformed inputs and products together
 /// (512 KiB, beside the weights in a 2 MiB L2).
@@ -65,18 +65,24 @@ pub(crate) fn winograd_tile(cout: usize) -> Tile {
 }
 
 /// The 1D transforms of one tile size: `M` outputs from `N = M + 2` inputs. The 2D transforms
-/// apply them to the columns, then to the rows.
-trait Transform<const M: usize, const N: usize> {
+/// apply them to the columns, then to the rows. The weight gradient
+/// ([`super::winograd_grad`]) runs the output and weight transforms backwards: their
+/// transposes, `A dy` and `Gt m`.
+pub(super) trait Transform<const M: usize, const N: usize> {
     /// `Bt d`.
     fn input(d: &[Lanes; N]) -> [Lanes; N];
     /// `G g`.
     fn weight(g: [f32; 3]) -> [f32; N];
     /// `At m`.
     fn output(m: &[Lanes; N]) -> [Lanes; M];
+    /// `A dy`: an output tile's gradient onto the `N` points.
+    fn output_t(dy: &[Lanes; M]) -> [Lanes; N];
+    /// `Gt m`: the points' gradient onto the 3 taps.
+    fn weight_t(m: &[Lanes; N]) -> [Lanes; 3];
 }
 
 /// F(2x2, 3x3).
-struct F2;
+pub(super) struct F2;
 
 impl Transform<2, 4> for F2 {
     #[inline(always)]
@@ -102,10 +108,29 @@ impl Transform<2, 4> for F2 {
             lanes(|q| m1[q] - m2[q] - m3[q]),
         ]
     }
+
+    #[inline(always)]
+    fn output_t([d0, d1]: &[Lanes; 2]) -> [Lanes; 4] {
+        [
+            *d0,
+            lanes(|q| d0[q] + d1[q]),
+            lanes(|q| d0[q] - d1[q]),
+            lanes(|q| -d1[q]),
+        ]
+    }
+
+    #[inline(always)]
+    fn weight_t([m0, m1, m2, m3]: &[Lanes; 4]) -> [Lanes; 3] {
+        [
+            lanes(|q| m0[q] + 0.5 * (m1[q] + m2[q])),
+            lanes(|q| 0.5 * (m1[q] - m2[q])),
+            lanes(|q| 0.5 * (m1[q] + m2[q]) + m3[q]),
+        ]
+    }
 }
 
 /// F(4x4, 3x3).
-struct F4;
+pub(super) struct F4;
 
 impl Transform<4, 6> for F4 {
     /// `Bt = [4 0 -5 0 1 0; 0 -4 -4 1 1 0; 0 4 -4 -1 1 0; 0 -2 -1 2 1 0; 0 2 -1 -2 1 0;
@@ -146,11 +171,32 @@ impl Transform<4, 6> for F4 {
             lanes(|q| m1[q] - m2[q] + 8.0 * (m3[q] - m4[q]) + m5[q]),
         ]
     }
+
+    #[inline(always)]
+    fn output_t([d0, d1, d2, d3]: &[Lanes; 4]) -> [Lanes; 6] {
+        [
+            *d0,
+            lanes(|q| d0[q] + d1[q] + d2[q] + d3[q]),
+            lanes(|q| d0[q] - d1[q] + d2[q] - d3[q]),
+            lanes(|q| d0[q] + 2.0 * d1[q] + 4.0 * d2[q] + 8.0 * d3[q]),
+            lanes(|q| d0[q] - 2.0 * d1[q] + 4.0 * d2[q] - 8.0 * d3[q]),
+            *d3,
+        ]
+    }
+
+    #[inline(always)]
+    fn weight_t([m0, m1, m2, m3, m4, m5]: &[Lanes; 6]) -> [Lanes; 3] {
+        [
+            lanes(|q| m0[q] / 4.0 - (m1[q] + m2[q]) / 6.0 + (m3[q] + m4[q]) / 24.0),
+            lanes(|q| (m2[q] - m1[q]) / 6.0 + (m3[q] - m4[q]) / 12.0),
+            lanes(|q| (m3[q] + m4[q] - m1[q] - m2[q]) / 6.0 + m5[q]),
+        ]
+    }
 }
 
 /// Runs `f` compiled for the widest vector unit this CPU has: the transforms are plain arrays
 /// of `LANES` floats, which the compiler turns into AVX-512 or AVX2 code only where it may.
-fn wide<R>(f: impl FnOnce() -> R) -> R {
+pub(super) fn wide<R>(f: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx512f")]
@@ -175,7 +221,7 @@ fn wide<R>(f: impl FnOnce() -> R) -> R {
 /// One vector of lanes, `f` lane by lane. A plain loop, not `std::array::from_fn`, which the
 /// compiler left as a call with the array in memory.
 #[inline(always)]
-fn lanes(f: impl Fn(usize) -> f32) -> Lanes {
+pub(super) fn lanes(f: impl Fn(usize) -> f32) -> Lanes {
     let mut l = [0f32; LANES];
     for (q, v) in l.iter_mut().enumerate() {
         *v = f(q);
@@ -185,7 +231,7 @@ fn lanes(f: impl Fn(usize) -> f32) -> Lanes {
 
 /// `LANES` floats of `x` from `at`.
 #[inline(always)]
-fn load(x: &[f32], at: usize) -> Lanes {
+pub(super) fn load(x: &[f32], at: usize) -> Lanes {
     let mut l = [0f32; LANES];
     l.copy_from_slice(&x[at..at + LANES]);
     l
@@ -199,7 +245,7 @@ thread_local! {
 /// `f` on `len` floats of this thread's scratch. The buffer is taken out of the thread-local
 /// while `f` runs, so a call nested on the same thread (rayon runs other tasks while it waits)
 /// gets a buffer of its own. The contents are whatever an earlier call left.
-fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+pub(super) fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
     let mut buf = SCRATCH.take();
     if buf.len() < len {
         buf.resize(len, 0.0);
@@ -440,7 +486,7 @@ impl Conv<'_> {
         let input = |r: usize, row: &mut [f32]| {
             let (img, ty) = ((t.start + r) / th, (t.start + r) % th);
             for (tx, vt) in row.chunks_exact_mut(points * cin).enumerate() {
-                self.input_tile::<M, N, T>(x, zeros, img, ty, tx, vt);
+                input_tile::<M, N, T>(x, zeros, [h, w, cin], [img, ty, tx], vt);
             }
         };
         let gemm = |p: usize, v: &[f32], m: SharedOut| {
@@ -499,55 +545,6 @@ impl Conv<'_> {
         }
     }
 
-    /// `V = Bt d B` for tile `(ty, tx)` of image `img` into `vt` (`[N²][cin]`): each patch row
-    /// transformed, then each column of those.
-    #[inline(always)]
-    fn input_tile<const M: usize, const N: usize, T: Transform<M, N>>(
-        &self,
-        x: &[f32],
-        zeros: &[f32],
-        img: usize,
-        ty: usize,
-        tx: usize,
-        vt: &mut [f32],
-    ) {
-        let (h, w, cin) = (self.h, self.w, self.cin);
-        // The N x N input patch: slices of cin channels (zeros off the image, the padding,
-        // also where the next or the last image lies).
-        let mut d = [[zeros; N]; N];
-        for (i, dr) in d.iter_mut().enumerate() {
-            let y = (M * ty + i) as isize - 1;
-            for (j, dv) in dr.iter_mut().enumerate() {
-                let xx = (M * tx + j) as isize - 1;
-                if y >= 0 && xx >= 0 && (y as usize) < h && (xx as usize) < w {
-                    *dv = &x[((img * h + y as usize) * w + xx as usize) * cin..][..cin];
-                }
-            }
-        }
-        // Plain loops into arrays the compiler keeps in registers and on the stack: built by
-        // `std::array::from_fn`, the arrays went through calls to memcpy at AVX2 (a fifth of
-        // layer1's time), and a zeroed array filled in per step had been a memset.
-        let mut r = [[[0f32; LANES]; N]; N];
-        for c0 in (0..cin).step_by(LANES) {
-            for (ri, di) in r.iter_mut().zip(&d) {
-                let mut row = [[0f32; LANES]; N];
-                for (v, dj) in row.iter_mut().zip(di) {
-                    *v = load(dj, c0);
-                }
-                *ri = T::input(&row);
-            }
-            for k in 0..N {
-                let mut col = [[0f32; LANES]; N];
-                for (v, ri) in col.iter_mut().zip(&r) {
-                    *v = ri[k];
-                }
-                for (i, c) in T::input(&col).iter().enumerate() {
-                    vt[(i * N + k) * cin + c0..][..LANES].copy_from_slice(c);
-                }
-            }
-        }
-    }
-
     /// `Y = At m A` plus bias, residual and ReLU for tile column `tx` of one tile row, from its
     /// products `mt` (`[N²][cout]`) into the row's output rows `dst` (`M` rows, fewer at the
     /// bottom edge; `residual` the same rows).
@@ -591,6 +588,52 @@ impl Conv<'_> {
                     }
                     dst[at..at + LANES].copy_from_slice(&o);
                 }
+            }
+        }
+    }
+}
+
+/// `V = Bt d B` for tile `(ty, tx)` of image `img` of the NHWC images `x` (`h x w x cin`
+/// each) into `vt` (`[N²][cin]`): each patch row transformed, then each column of those.
+#[inline(always)]
+pub(super) fn input_tile<const M: usize, const N: usize, T: Transform<M, N>>(
+    x: &[f32],
+    zeros: &[f32],
+    [h, w, cin]: [usize; 3],
+    [img, ty, tx]: [usize; 3],
+    vt: &mut [f32],
+) {
+    // The N x N input patch: slices of cin channels (zeros off the image, the padding,
+    // also where the next or the last image lies).
+    let mut d = [[zeros; N]; N];
+    for (i, dr) in d.iter_mut().enumerate() {
+        let y = (M * ty + i) as isize - 1;
+        for (j, dv) in dr.iter_mut().enumerate() {
+            let xx = (M * tx + j) as isize - 1;
+            if y >= 0 && xx >= 0 && (y as usize) < h && (xx as usize) < w {
+                *dv = &x[((img * h + y as usize) * w + xx as usize) * cin..][..cin];
+            }
+        }
+    }
+    // Plain loops into arrays the compiler keeps in registers and on the stack: built by
+    // `std::array::from_fn`, the arrays went through calls to memcpy at AVX2 (a fifth of
+    // layer1's time), and a zeroed array filled in per step had been a memset.
+    let mut r = [[[0f32; LANES]; N]; N];
+    for c0 in (0..cin).step_by(LANES) {
+        for (ri, di) in r.iter_mut().zip(&d) {
+            let mut row = [[0f32; LANES]; N];
+            for (v, dj) in row.iter_mut().zip(di) {
+                *v = load(dj, c0);
+            }
+            *ri = T::input(&row);
+        }
+        for k in 0..N {
+            let mut col = [[0f32; LANES]; N];
+            for (v, ri) in col.iter_mut().zip(&r) {
+                *v = ri[k];
+            }
+            for (i, c) in T::input(&col).iter().enumerate() {
+                vt[(i * N + k) * cin + c0..][..LANES].copy_from_slice(c);
             }
         }
     }
