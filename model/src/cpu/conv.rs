@@ -61,7 +61,7 @@ use burn::nn::conv::Conv2d;
 use burn::tensor::{DType, Device, Tensor, TensorData};
 use rayon::prelude::*;
 
-use super::base::{SharedOut, f32s, in_place, tensor};
+use super::base::{SharedOut, f32s, in_place, tensor, transpose};
 use super::gemm::{Parallelism, gemm_call, gemm_slice};
 use super::profile::{self, Group};
 use super::winograd::{self, winograd_tile};
@@ -810,28 +810,6 @@ fn winograd_weight_grad_nchw(x: &[f32], dy: &[f32], g: &Geometry) -> Vec<f32> {
         );
     }
     grad.finish()
-}
-
-/// `dst[c][r] = src[r][c]` for a `rows x cols` row-major `src`, in parallel over 64 x 64 tiles.
-/// (By blocks of destination rows only, a map with 64 channels was one block: the NHWC-to-NCHW
-/// transposes around layer1's Winograd ran on one thread, 7.6 ms a call at 2 x 480x640.)
-fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
-    const BLOCK: usize = 64;
-    assert!(src.len() >= rows * cols && dst.len() >= rows * cols);
-    let (rb, cb) = (rows.div_ceil(BLOCK), cols.div_ceil(BLOCK));
-    let out = SharedOut(dst.as_mut_ptr());
-    (0..rb * cb).into_par_iter().for_each(|t| {
-        let (r0, c0) = ((t / cb) * BLOCK, (t % cb) * BLOCK);
-        let (r1, c1) = ((r0 + BLOCK).min(rows), (c0 + BLOCK).min(cols));
-        for c in c0..c1 {
-            // SAFETY: this tile alone writes dst[c][r0..r1], inside dst (cols rows of `rows`).
-            let d =
-                unsafe { std::slice::from_raw_parts_mut({ out }.0.add(c * rows + r0), r1 - r0) };
-            for (v, r) in d.iter_mut().zip(r0..r1) {
-                *v = src[r * cols + c];
-            }
-        }
-    });
 }
 
 /// `dW^T[K, Cout] = Σ col · dY^T` on a large map, from im2col tiles ([`Geometry::col_tile`])

@@ -371,6 +371,8 @@ unsafe fn copy_runs<const W: usize>(out: *mut f32, src: *const f32, stride: usiz
 mod x86 {
     use std::arch::x86_64::*;
 
+    use super::super::base::x86::transpose8;
+
     /// A sliver of `W` floats a step from `lines` runs of `kc` floats (run `l` at
     /// `src + l · stride`; `lines <= W`, the rest zeros): `out[p · W + l] = src[l · stride + p]`,
     /// by 8 x 8 transposes in registers. With `W = 6` each step is stored 8 floats wide (the
@@ -416,41 +418,6 @@ mod x86 {
                     }
                 }
             }
-        }
-    }
-
-    /// The columns of 8 rows of 8 floats.
-    #[inline(always)]
-    unsafe fn transpose8(r: [__m256; 8]) -> [__m256; 8] {
-        // SAFETY: register shuffles (the caller runs with AVX enabled).
-        unsafe {
-            // Pairs of rows interleaved, then quads, then the 128-bit halves swapped.
-            let t0 = _mm256_unpacklo_ps(r[0], r[1]);
-            let t1 = _mm256_unpackhi_ps(r[0], r[1]);
-            let t2 = _mm256_unpacklo_ps(r[2], r[3]);
-            let t3 = _mm256_unpackhi_ps(r[2], r[3]);
-            let t4 = _mm256_unpacklo_ps(r[4], r[5]);
-            let t5 = _mm256_unpackhi_ps(r[4], r[5]);
-            let t6 = _mm256_unpacklo_ps(r[6], r[7]);
-            let t7 = _mm256_unpackhi_ps(r[6], r[7]);
-            let s0 = _mm256_shuffle_ps::<0x44>(t0, t2);
-            let s1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
-            let s2 = _mm256_shuffle_ps::<0x44>(t1, t3);
-            let s3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
-            let s4 = _mm256_shuffle_ps::<0x44>(t4, t6);
-            let s5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
-            let s6 = _mm256_shuffle_ps::<0x44>(t5, t7);
-            let s7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
-            [
-                _mm256_permute2f128_ps::<0x20>(s0, s4),
-                _mm256_permute2f128_ps::<0x20>(s1, s5),
-                _mm256_permute2f128_ps::<0x20>(s2, s6),
-                _mm256_permute2f128_ps::<0x20>(s3, s7),
-                _mm256_permute2f128_ps::<0x31>(s0, s4),
-                _mm256_permute2f128_ps::<0x31>(s1, s5),
-                _mm256_permute2f128_ps::<0x31>(s2, s6),
-                _mm256_permute2f128_ps::<0x31>(s3, s7),
-            ]
         }
     }
 
