@@ -464,7 +464,8 @@ impl TrainConv for Flex {
         // it saves. Large maps take the tiles of [`weight_grad_tiled`]. The 3x3 stride-1
         // convolutions that run forward by Winograd take its transforms here too, with 4 (or
         // 2.25) times fewer multiplies: at batch 8, AVX2, layer2-4 at 480x640 and layer1 at
-        // 96x128 in about half the time, layer1 at 480x640 in 0.65-0.75 of it.
+        // 96x128 in 0.41-0.53 of im2col's time, layer1 at 480x640 in 0.64-0.72
+        // (docs/cpu-kernels.md, training item 17).
         if g.winograd() {
             let dw = winograd_weight_grad_nchw(&x, &dy, &g);
             return tensor(dw, [g.cout, g.cin, g.kernel, g.kernel]);
