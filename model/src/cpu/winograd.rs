@@ -194,28 +194,84 @@ impl Transform<4, 6> for F4 {
     }
 }
 
-/// Runs `f` compiled for the widest vector unit this CPU has: the transforms are plain arrays
-/// of `LANES` floats, which the compiler turns into AVX-512 or AVX2 code only where it may.
-pub(super) fn wide<R>(f: impl FnOnce() -> R) -> R {
+/// Work that [`wide`] compiles for the widest vector unit this CPU has: the transforms are
+/// plain arrays of `LANES` floats, which the compiler turns into AVX-512 or AVX2 code only
+/// where it may. `run` must be `#[inline(always)]`, so that its body lands inside the
+/// `#[target_feature]` functions below. (A closure handed to such a function is compiled on its
+/// own, for the baseline's SSE, wherever the compiler does not inline it, and it did not: the
+/// transforms ran on 4 lanes at AVX2 and AVX-512 alike.)
+pub(super) trait Wide {
+    type Output;
+    fn run(self) -> Self::Output;
+}
+
+/// `work.run()` compiled for AVX-512 or AVX2 where the CPU has it ([`isa`]).
+pub(super) fn wide<W: Wide>(work: W) -> W::Output {
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx512f")]
-        fn avx512<R>(f: impl FnOnce() -> R) -> R {
-            f()
+        fn avx512<W: Wide>(work: W) -> W::Output {
+            work.run()
         }
         #[target_feature(enable = "avx2,fma")]
-        fn avx2<R>(f: impl FnOnce() -> R) -> R {
-            f()
+        fn avx2<W: Wide>(work: W) -> W::Output {
+            work.run()
         }
         match isa() {
             // SAFETY: `isa` is at most what the CPU has: AVX-512F here.
-            Isa::Avx512 => return unsafe { avx512(f) },
+            Isa::Avx512 => return unsafe { avx512(work) },
             // SAFETY: as above, AVX2 and FMA.
-            Isa::Avx2 => return unsafe { avx2(f) },
+            Isa::Avx2 => return unsafe { avx2(work) },
             Isa::Sse | Isa::Generic => {}
         }
     }
-    f()
+    work.run()
+}
+
+/// The input transforms of one tile row (tile row `ty` of image `img`) into `row`
+/// (`[tiles of the row][N²][cin]`).
+pub(super) struct InputRow<'a, const M: usize, const N: usize, T> {
+    pub x: &'a [f32],
+    pub zeros: &'a [f32],
+    /// `[h, w, cin]`.
+    pub dims: [usize; 3],
+    /// `[img, ty]`.
+    pub at: [usize; 2],
+    pub row: &'a mut [f32],
+    pub transform: std::marker::PhantomData<T>,
+}
+
+impl<const M: usize, const N: usize, T: Transform<M, N>> Wide for InputRow<'_, M, N, T> {
+    type Output = ();
+    #[inline(always)]
+    fn run(self) {
+        let [img, ty] = self.at;
+        let cin = self.dims[2];
+        for (tx, vt) in self.row.chunks_exact_mut(N * N * cin).enumerate() {
+            input_tile::<M, N, T>(self.x, self.zeros, self.dims, [img, ty, tx], vt);
+        }
+    }
+}
+
+/// The output transforms and epilogue of one tile row from its products `m`
+/// (`[tiles of the row][N²][cout]`) into its output rows `dst` (and the residual's `res`).
+struct OutputRow<'a, const M: usize, const N: usize, T> {
+    conv: &'a Conv<'a>,
+    m: &'a [f32],
+    res: Option<&'a [f32]>,
+    dst: &'a mut [f32],
+    transform: std::marker::PhantomData<T>,
+}
+
+impl<const M: usize, const N: usize, T: Transform<M, N>> Wide for OutputRow<'_, M, N, T> {
+    type Output = ();
+    #[inline(always)]
+    fn run(self) {
+        let per_tile = N * N * self.conv.cout;
+        for (tx, mt) in self.m.chunks_exact(per_tile).enumerate() {
+            self.conv.output_tile::<M, N, T>(mt, tx, self.res, self.dst);
+        }
+    }
 }
 
 /// One vector of lanes, `f` lane by lane. A plain loop, not `std::array::from_fn`, which the
@@ -452,7 +508,7 @@ impl Conv<'_> {
             (0..blocks).into_par_iter().for_each(|b| {
                 let t = b * rows..((b + 1) * rows).min(th);
                 with_scratch(t.len() * tw * per_tile, |scratch| {
-                    wide(|| self.block::<M, N, T>(x, &zeros, t, residual, dst, scratch, false))
+                    self.block::<M, N, T>(x, &zeros, t, residual, dst, scratch, false)
                 });
             });
         } else {
@@ -484,10 +540,14 @@ impl Conv<'_> {
         let (v, m) = scratch.split_at_mut(tiles * points * cin);
         let m = &mut m[..tiles * points * cout];
         let input = |r: usize, row: &mut [f32]| {
-            let (img, ty) = ((t.start + r) / th, (t.start + r) % th);
-            for (tx, vt) in row.chunks_exact_mut(points * cin).enumerate() {
-                input_tile::<M, N, T>(x, zeros, [h, w, cin], [img, ty, tx], vt);
-            }
+            wide(InputRow::<M, N, T> {
+                x,
+                zeros,
+                dims: [h, w, cin],
+                at: [(t.start + r) / th, (t.start + r) % th],
+                row,
+                transform: std::marker::PhantomData,
+            })
         };
         let gemm = |p: usize, v: &[f32], m: SharedOut| {
             // SAFETY: m holds tiles x points x cout floats, and point p's product is row t's
@@ -515,23 +575,24 @@ impl Conv<'_> {
             // SAFETY: rows y0..y1 of image img, inside out (the caller's images x h x w x cout
             // floats); no other tile row's output rows overlap them, and no one else reads
             // them while this runs.
-            let d =
+            let dst =
                 unsafe { std::slice::from_raw_parts_mut({ out }.0.add(span.start), span.len()) };
-            for tx in 0..tw {
-                let mt = &m[(r * tw + tx) * points * cout..][..points * cout];
-                self.output_tile::<M, N, T>(mt, tx, res, d);
-            }
+            wide(OutputRow::<M, N, T> {
+                conv: self,
+                m: &m[r * tw * points * cout..][..tw * points * cout],
+                res,
+                dst,
+                transform: std::marker::PhantomData,
+            })
         };
         let mp = SharedOut(m.as_mut_ptr());
         if parallel {
             v.par_chunks_mut(tw * points * cin)
                 .enumerate()
-                .for_each(|(r, row)| wide(|| input(r, row)));
+                .for_each(|(r, row)| input(r, row));
             (0..points).into_par_iter().for_each(|p| gemm(p, v, mp));
             let m = &*m;
-            (0..t.len())
-                .into_par_iter()
-                .for_each(|r| wide(|| output(m, r)));
+            (0..t.len()).into_par_iter().for_each(|r| output(m, r));
         } else {
             for (r, row) in v.chunks_mut(tw * points * cin).enumerate() {
                 input(r, row);

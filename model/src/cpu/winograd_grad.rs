@@ -12,10 +12,12 @@
 //! each point's product on one thread over the run's tiles in order), so a step gives the same
 //! bits every time.
 
+use std::marker::PhantomData;
+
 use rayon::prelude::*;
 
 use super::gemm::gemm_slice;
-use super::winograd::{F2, F4, LANES, Tile, Transform, input_tile, load, wide, with_scratch};
+use super::winograd::{F2, F4, InputRow, LANES, Tile, Transform, Wide, load, wide, with_scratch};
 
 /// The floats of a block's transformed tiles (4 MiB), or twice the sums where those are larger
 /// (each block reads and writes all of them once). Layer1's weight gradient at batch 8 and
@@ -116,16 +118,23 @@ impl WeightGrad {
                     .zip(d.par_chunks_mut(tw * points * cout))
                     .enumerate()
                     .for_each(|(r, (vr, dr))| {
-                        let (img, ty) = ((r0 + r) / th, (r0 + r) % th);
-                        wide(|| {
-                            for tx in 0..tw {
-                                let at = [img, ty, tx];
-                                let vt = &mut vr[tx * points * cin..][..points * cin];
-                                input_tile::<M, N, T>(x, &zeros[..cin], [h, w, cin], at, vt);
-                                let dt = &mut dr[tx * points * cout..][..points * cout];
-                                grad_tile::<M, N, T>(dy, &zeros[..cout], [h, w, cout], at, dt);
-                            }
-                        })
+                        let at = [(r0 + r) / th, (r0 + r) % th];
+                        wide(InputRow::<M, N, T> {
+                            x,
+                            zeros: &zeros[..cin],
+                            dims: [h, w, cin],
+                            at,
+                            row: vr,
+                            transform: PhantomData,
+                        });
+                        wide(GradRow::<M, N, T> {
+                            dy,
+                            zeros: &zeros[..cout],
+                            dims: [h, w, cout],
+                            at,
+                            row: dr,
+                            transform: PhantomData,
+                        });
                     });
                 let (v, d) = (&*v, &*d);
                 sums.par_chunks_mut(cout * cin)
@@ -164,32 +173,80 @@ impl WeightGrad {
         dw.par_chunks_mut(cin * 9)
             .enumerate()
             .for_each(|(co, out)| {
-                wide(|| {
-                    for c0 in (0..cin).step_by(LANES) {
-                        // Rows: each point row i onto the 3 taps across, then each tap column down.
-                        let mut r = [[[0f32; LANES]; 3]; N];
-                        for (i, ri) in r.iter_mut().enumerate() {
-                            let mut row = [[0f32; LANES]; N];
-                            for (j, v) in row.iter_mut().enumerate() {
-                                *v = load(sums, ((i * N + j) * cout + co) * cin + c0);
-                            }
-                            *ri = T::weight_t(&row);
-                        }
-                        for kx in 0..3 {
-                            let mut col = [[0f32; LANES]; N];
-                            for (v, ri) in col.iter_mut().zip(&r) {
-                                *v = ri[kx];
-                            }
-                            for (ky, taps) in T::weight_t(&col).iter().enumerate() {
-                                for (q, t) in taps.iter().enumerate() {
-                                    out[(c0 + q) * 9 + ky * 3 + kx] = *t;
-                                }
-                            }
-                        }
-                    }
+                wide(Taps::<M, N, T> {
+                    sums,
+                    co,
+                    cout,
+                    out,
+                    transform: PhantomData,
                 })
             });
         dw
+    }
+}
+
+/// The output-gradient transforms of one tile row (tile row `ty` of image `img`) into `row`
+/// (`[tiles of the row][N²][cout]`).
+struct GradRow<'a, const M: usize, const N: usize, T> {
+    dy: &'a [f32],
+    zeros: &'a [f32],
+    /// `[h, w, cout]`.
+    dims: [usize; 3],
+    /// `[img, ty]`.
+    at: [usize; 2],
+    row: &'a mut [f32],
+    transform: PhantomData<T>,
+}
+
+impl<const M: usize, const N: usize, T: Transform<M, N>> Wide for GradRow<'_, M, N, T> {
+    type Output = ();
+    #[inline(always)]
+    fn run(self) {
+        let [img, ty] = self.at;
+        let cout = self.dims[2];
+        for (tx, dt) in self.row.chunks_exact_mut(N * N * cout).enumerate() {
+            grad_tile::<M, N, T>(self.dy, self.zeros, self.dims, [img, ty, tx], dt);
+        }
+    }
+}
+
+/// `Gt S G` for output channel `co` and every input channel into `out` (`[cin][3][3]`), from
+/// the sums `[N²][cout][cin]`, [`LANES`] input channels at a time.
+struct Taps<'a, const M: usize, const N: usize, T> {
+    sums: &'a [f32],
+    co: usize,
+    cout: usize,
+    out: &'a mut [f32],
+    transform: PhantomData<T>,
+}
+
+impl<const M: usize, const N: usize, T: Transform<M, N>> Wide for Taps<'_, M, N, T> {
+    type Output = ();
+    #[inline(always)]
+    fn run(self) {
+        let (co, cout, cin) = (self.co, self.cout, self.out.len() / 9);
+        for c0 in (0..cin).step_by(LANES) {
+            // Rows: each point row i onto the 3 taps across, then each tap column down.
+            let mut r = [[[0f32; LANES]; 3]; N];
+            for (i, ri) in r.iter_mut().enumerate() {
+                let mut row = [[0f32; LANES]; N];
+                for (j, v) in row.iter_mut().enumerate() {
+                    *v = load(self.sums, ((i * N + j) * cout + co) * cin + c0);
+                }
+                *ri = T::weight_t(&row);
+            }
+            for kx in 0..3 {
+                let mut col = [[0f32; LANES]; N];
+                for (v, ri) in col.iter_mut().zip(&r) {
+                    *v = ri[kx];
+                }
+                for (ky, taps) in T::weight_t(&col).iter().enumerate() {
+                    for (q, t) in taps.iter().enumerate() {
+                        self.out[(c0 + q) * 9 + ky * 3 + kx] = *t;
+                    }
+                }
+            }
+        }
     }
 }
 
