@@ -277,7 +277,7 @@ impl<const M: usize, const N: usize, T: Transform<M, N>> Wide for OutputRow<'_, 
 /// One vector of lanes, `f` lane by lane. A plain loop, not `std::array::from_fn`, which the
 /// compiler left as a call with the array in memory.
 #[inline(always)]
-pub(super) fn lanes(f: impl Fn(usize) -> f32) -> Lanes {
+fn lanes(f: impl Fn(usize) -> f32) -> Lanes {
     let mut l = [0f32; LANES];
     for (q, v) in l.iter_mut().enumerate() {
         *v = f(q);
