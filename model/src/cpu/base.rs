@@ -61,7 +61,7 @@ unsafe impl Sync for SharedOut {}
 /// each by 8 x 8 blocks in AVX registers where the CPU has AVX2 (the edges one float at a
 /// time). By blocks of destination rows only, a map with 64 channels was one block: the
 /// NHWC-to-NCHW transposes around layer1's Winograd ran on one thread, 7.6 ms a call at 2 x
-/// 480x640. One float at a time, the transposes around the Winograd convolutions took 194-270
+/// 480x640. One float at a time, the transposes around the Winograd convolutions took 191-275
 /// ms of a 480x640 training step at batch 8 (AVX2, AMD EPYC Zen 5).
 pub(crate) fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
     const BLOCK: usize = 64;

@@ -228,27 +228,45 @@ pub(super) fn wide<W: Wide>(work: W) -> W::Output {
     work.run()
 }
 
-/// The input transforms of one tile row (tile row `ty` of image `img`) into `row`
-/// (`[tiles of the row][N²][cin]`).
-pub(super) struct InputRow<'a, const M: usize, const N: usize, T> {
-    pub x: &'a [f32],
+/// One tile's transform for [`TileRow`]: the `N²` points of tile `[img, ty, tx]` of the NHWC
+/// maps `src` (`[h, w, c]` each) into `out` (`[N²][c]`).
+pub(super) trait TileOp<const M: usize, const N: usize, T> {
+    fn tile(src: &[f32], zeros: &[f32], dims: [usize; 3], at: [usize; 3], out: &mut [f32]);
+}
+
+/// The input transform, `Bt d B` ([`input_tile`]).
+pub(super) struct Input;
+
+impl<const M: usize, const N: usize, T: Transform<M, N>> TileOp<M, N, T> for Input {
+    #[inline(always)]
+    fn tile(src: &[f32], zeros: &[f32], dims: [usize; 3], at: [usize; 3], out: &mut [f32]) {
+        input_tile::<M, N, T>(src, zeros, dims, at, out)
+    }
+}
+
+/// `Op`'s transforms of one tile row (tile row `ty` of image `img`) into `row` (`[tiles of the
+/// row][N²][c]`).
+pub(super) struct TileRow<'a, const M: usize, const N: usize, T, Op> {
+    pub src: &'a [f32],
     pub zeros: &'a [f32],
-    /// `[h, w, cin]`.
+    /// `[h, w, c]`.
     pub dims: [usize; 3],
     /// `[img, ty]`.
     pub at: [usize; 2],
     pub row: &'a mut [f32],
-    pub transform: std::marker::PhantomData<T>,
+    pub op: std::marker::PhantomData<(T, Op)>,
 }
 
-impl<const M: usize, const N: usize, T: Transform<M, N>> Wide for InputRow<'_, M, N, T> {
+impl<const M: usize, const N: usize, T: Transform<M, N>, Op: TileOp<M, N, T>> Wide
+    for TileRow<'_, M, N, T, Op>
+{
     type Output = ();
     #[inline(always)]
     fn run(self) {
         let [img, ty] = self.at;
-        let cin = self.dims[2];
-        for (tx, vt) in self.row.chunks_exact_mut(N * N * cin).enumerate() {
-            input_tile::<M, N, T>(self.x, self.zeros, self.dims, [img, ty, tx], vt);
+        let c = self.dims[2];
+        for (tx, out) in self.row.chunks_exact_mut(N * N * c).enumerate() {
+            Op::tile(self.src, self.zeros, self.dims, [img, ty, tx], out);
         }
     }
 }
@@ -316,6 +334,21 @@ pub(super) fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R 
 pub enum Tile {
     F2,
     F4,
+}
+
+impl Tile {
+    /// `M`: the outputs along a tile's side.
+    pub(super) fn m(self) -> usize {
+        match self {
+            Tile::F2 => 2,
+            Tile::F4 => 4,
+        }
+    }
+
+    /// `N²`: the points of a transformed tile (`N = M + 2`).
+    pub(super) fn points(self) -> usize {
+        (self.m() + 2).pow(2)
+    }
 }
 
 /// A 3x3 convolution's weights transformed for one tile size: per point a `cin x cout` matrix,
@@ -415,11 +448,8 @@ impl Weights {
     /// How many `h x w` images one run takes at most ([`Conv::run`] goes through a batch in
     /// runs of that many): as many as keep a run's buffers within [`RUN_FLOATS`], at least one.
     pub fn images_per_run(&self, h: usize, w: usize) -> usize {
-        let (m, n) = match self.tile {
-            Tile::F2 => (2, 4),
-            Tile::F4 => (4, 6),
-        };
-        let per_image = h.div_ceil(m) * w.div_ceil(m) * n * n * (self.cin + self.cout);
+        let m = self.tile.m();
+        let per_image = h.div_ceil(m) * w.div_ceil(m) * self.tile.points() * (self.cin + self.cout);
         (RUN_FLOATS / per_image.max(1)).max(1)
     }
 }
@@ -540,13 +570,13 @@ impl Conv<'_> {
         let (v, m) = scratch.split_at_mut(tiles * points * cin);
         let m = &mut m[..tiles * points * cout];
         let input = |r: usize, row: &mut [f32]| {
-            wide(InputRow::<M, N, T> {
-                x,
+            wide(TileRow::<M, N, T, Input> {
+                src: x,
                 zeros,
                 dims: [h, w, cin],
                 at: [(t.start + r) / th, (t.start + r) % th],
                 row,
-                transform: std::marker::PhantomData,
+                op: std::marker::PhantomData,
             })
         };
         let gemm = |p: usize, v: &[f32], m: SharedOut| {

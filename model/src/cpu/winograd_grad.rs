@@ -17,7 +17,9 @@ use std::marker::PhantomData;
 use rayon::prelude::*;
 
 use super::gemm::gemm_slice;
-use super::winograd::{F2, F4, InputRow, LANES, Tile, Transform, Wide, load, wide, with_scratch};
+use super::winograd::{
+    F2, F4, Input, LANES, Tile, TileOp, TileRow, Transform, Wide, load, wide, with_scratch,
+};
 
 /// The floats of a block's transformed tiles (4 MiB), or twice the sums where those are larger
 /// (each block reads and writes all of them once). Layer1's weight gradient at batch 8 and
@@ -47,7 +49,7 @@ impl WeightGrad {
             super::winograd::supports(cin, cout),
             "winograd: channels not multiples of {LANES}"
         );
-        let points = points(tile);
+        let points = tile.points();
         Self {
             tile,
             cin,
@@ -65,8 +67,8 @@ impl WeightGrad {
     /// How many `h x w` images a run of [`WeightGrad::add`] should take (the caller's NHWC
     /// copies are a run's size): enough to fill a block, at least one.
     pub fn images_per_run(&self, h: usize, w: usize) -> usize {
-        let m = tile_m(self.tile);
-        let per_image = h.div_ceil(m) * w.div_ceil(m) * points(self.tile) * (self.cin + self.cout);
+        let m = self.tile.m();
+        let per_image = h.div_ceil(m) * w.div_ceil(m) * self.tile.points() * (self.cin + self.cout);
         (self.block_floats() / per_image.max(1)).max(1)
     }
 
@@ -119,21 +121,21 @@ impl WeightGrad {
                     .enumerate()
                     .for_each(|(r, (vr, dr))| {
                         let at = [(r0 + r) / th, (r0 + r) % th];
-                        wide(InputRow::<M, N, T> {
-                            x,
+                        wide(TileRow::<M, N, T, Input> {
+                            src: x,
                             zeros: &zeros[..cin],
                             dims: [h, w, cin],
                             at,
                             row: vr,
-                            transform: PhantomData,
+                            op: PhantomData,
                         });
-                        wide(GradRow::<M, N, T> {
-                            dy,
+                        wide(TileRow::<M, N, T, OutputGrad> {
+                            src: dy,
                             zeros: &zeros[..cout],
                             dims: [h, w, cout],
                             at,
                             row: dr,
-                            transform: PhantomData,
+                            op: PhantomData,
                         });
                     });
                 let (v, d) = (&*v, &*d);
@@ -185,28 +187,13 @@ impl WeightGrad {
     }
 }
 
-/// The output-gradient transforms of one tile row (tile row `ty` of image `img`) into `row`
-/// (`[tiles of the row][N²][cout]`).
-struct GradRow<'a, const M: usize, const N: usize, T> {
-    dy: &'a [f32],
-    zeros: &'a [f32],
-    /// `[h, w, cout]`.
-    dims: [usize; 3],
-    /// `[img, ty]`.
-    at: [usize; 2],
-    row: &'a mut [f32],
-    transform: PhantomData<T>,
-}
+/// The output gradient's transform, `A dY At` ([`grad_tile`]).
+struct OutputGrad;
 
-impl<const M: usize, const N: usize, T: Transform<M, N>> Wide for GradRow<'_, M, N, T> {
-    type Output = ();
+impl<const M: usize, const N: usize, T: Transform<M, N>> TileOp<M, N, T> for OutputGrad {
     #[inline(always)]
-    fn run(self) {
-        let [img, ty] = self.at;
-        let cout = self.dims[2];
-        for (tx, dt) in self.row.chunks_exact_mut(N * N * cout).enumerate() {
-            grad_tile::<M, N, T>(self.dy, self.zeros, self.dims, [img, ty, tx], dt);
-        }
+    fn tile(src: &[f32], zeros: &[f32], dims: [usize; 3], at: [usize; 3], out: &mut [f32]) {
+        grad_tile::<M, N, T>(src, zeros, dims, at, out)
     }
 }
 
@@ -248,17 +235,6 @@ impl<const M: usize, const N: usize, T: Transform<M, N>> Wide for Taps<'_, M, N,
             }
         }
     }
-}
-
-fn tile_m(tile: Tile) -> usize {
-    match tile {
-        Tile::F2 => 2,
-        Tile::F4 => 4,
-    }
-}
-
-fn points(tile: Tile) -> usize {
-    (tile_m(tile) + 2).pow(2)
 }
 
 /// `A dY At` for output tile `(ty, tx)` of image `img` of the NHWC gradients `dy` (`h x w x
